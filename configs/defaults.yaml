@@ -23,14 +23,21 @@ two_scale:
   kernel_size: 9    # the paper's 9x9 Gaussian
   sigma: 2.0
 fluid:              # the SPH block under the patch: no larger than the scene needs
-  spacing: auto     # finest wavelength of the low-frequency field / points_per_wavelength
+  spacing: auto     # finest wavelength of the low-frequency field / points_per_wavelength,
+                    # finer for a fast surface (lag_pixels); torchfluid.guidance.sizing
   depth: auto       # half the longest wavelength (deep-water motion has decayed below)
-  points_per_wavelength: 8
+  points_per_wavelength: 6.5
+  lag_pixels: 3.0
   rest_level: 0.0
 sph:
   periodic: true    # open water: the patch repeats sideways
-guidance:           # the paper's Sec. 4 schedule and weights
+guidance:
+  # The paper's Sec. 4 schedule and traction weight. V_g also carries the horizontal surface
+  # velocity linear wave theory pairs with dz/dt, relaxed at w_m = 0.5/h: closer to the truth
+  # than the paper's vertical V_g at 0.015/h on every scene but slight_waves, and on the SPH tank
+  # (docs/BENCHMARKS.md). The paper's guidance: configs/gentle_waves_paper.yaml.
+  target_velocity: potential
   w_a: 0.5          # x 1/h
-  w_m: 0.015        # x 1/h
+  w_m: 0.5          # x 1/h
   dt: 0.001         # s, Psi = 40 steps per frame at 25 fps
   settle_time: 0.25  # s: five drag time constants (settle_damping_time 0.05 s)

@@ -10,22 +10,20 @@ scene:
   tank:
     shake_accel: 3.0  # m/s^2 along x
     shake_time: 0.25  # s
+    spacing: 0.03     # m, the ground truth's particles (2400); Table 1 reconstructs at this one
 light:
   tilt_deg: 0.0       # light from +x, the direction the tank sloshes in
   slant_deg: 45.0     # oblique light: SFS has a linear signal to invert
 heightfield:
   stage: pentland
 fluid:
-  spacing: 0.03
-  depth: 0.18
+  # spacing: auto (defaults.yaml): from the video's finest wavelength. At the tank's 0.03 m the
+  # reconstruction starts from the tank's own particles and Eq. 7 matches them by index; at any
+  # other, Eq. 7 matches by material point (torchfluid.metrics.material_depth_rmse).
+  depth: 0.18         # the tank's water depth: a walled tank holds what it holds
 sph:
   periodic: false     # a walled tank
   # Index-matched particle paths are chaotic: rerun from initial particles jittered by 10 um, the
   # tank itself differs by 4.3 mm (Eq. 7 mean) at alpha 0.05 and 1.7 mm at 0.2 (`bench tank`,
   # "twin"). The more viscous tank keeps that floor well under the error being measured.
   viscosity: 0.2
-guidance:
-  # Targets also carry the horizontal surface velocity of linear wave theory, relaxed at
-  # w_m = 0.5/h (docs/BENCHMARKS.md, Table 1: 8.8 mm against 15.8 mm with the paper's guidance).
-  target_velocity: potential
-  w_m: 0.5

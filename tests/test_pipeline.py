@@ -123,6 +123,25 @@ def test_surface_follows_a_moving_standing_wave(settled):
     assert state.velocities.norm(dim=1).max().item() < 1.0
 
 
+def test_preroll_starts_the_fluid_in_frame_0s_shape(settled):
+    """guidance.preroll_time: held frame-0 targets pull the settled fluid into their shape,
+    and the clock is left where it was."""
+    settled_rec, state0 = settled
+    rec = Reconstructor(tiny_config("guidance.preroll_time=0.2"), (PIXELS, PIXELS),
+                        EXTENT / PIXELS, 25.0, torch.device("cpu"))
+    rec.target_offset = settled_rec.target_offset
+    state = rec.solver.initial_state(state0.positions).replace(time=-0.04, step=0)
+    targets = rec.targets(standing_wave(0.012, 0.1, 0.4), None)  # the crest of the wave
+    goal = targets.positions[:, 2] + rec.target_offset
+    before = (rec.surface(state) - goal).pow(2).mean().sqrt().item()
+    rolled = rec.preroll(state, targets)
+    after = (rec.surface(rolled) - goal).pow(2).mean().sqrt().item()
+    assert after < 0.5 * before
+    assert (rolled.time, rolled.step) == (state.time, state.step)
+    assert rolled.velocities.norm(dim=1).max().item() < 0.1  # held still: V_g = 0 and the drag
+    assert settled_rec.preroll(state, targets) is state  # preroll_time 0 (the paper): no-op
+
+
 def test_unguided_fluid_does_not_follow(settled):
     """The same run with both weights 0: the surface stays flat (the test above is not free)."""
     _, state0 = settled
@@ -152,6 +171,15 @@ def test_bad_configs_exit_2_with_one_line(tmp_path, capsys, override, message):
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2
     assert len(err) == 1 and message in err[0], err
+
+
+def test_a_bad_scene_config_leaves_no_run_directory(tmp_path, capsys):
+    out = tmp_path / "run"
+    code = main(["reconstruct", "configs/sph_tank.yaml", "--out", str(out),
+                 "--set", "scene.tank.spacing=0"])
+    assert code == 2
+    assert "scene.tank.spacing" in capsys.readouterr().err
+    assert not out.exists()
 
 
 def test_sph_tank_needs_walls(tmp_path, capsys):

@@ -86,7 +86,11 @@ def bench_tank(quick: bool, device: torch.device) -> dict:
     from torchfluid.scenes.sph_tank import SphTankScene
 
     overrides = ["scene.frames=3", "scene.resolution=32", "guidance.settle_time=0.05",
-                 "fluid.spacing=0.06"] if quick else []
+                 "scene.tank.spacing=0.06"] if quick else []
+    # Table 1 is the paper's protocol: the reconstruction starts from the tank's own particles.
+    tank = load_config(CONFIGS / "sph_tank.yaml", overrides)
+    overrides = [*overrides, f"fluid.spacing={tank.scene.tank.spacing or tank.fluid.spacing}",
+                 f"fluid.depth={tank.scene.tank.depth or tank.fluid.depth}"]
     metrics = _run("sph_tank", overrides, device)
     paper = _run("sph_tank", [*overrides, *PAPER_GUIDANCE], device)
     scene = SphTankScene(load_config(CONFIGS / "sph_tank.yaml", overrides))

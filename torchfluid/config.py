@@ -83,11 +83,23 @@ class FaultConfig:
 
 @dataclass
 class TankConfig:
-    """The SPH ground-truth tank (scene kind ``sph_tank``): a settled box of fluid, the size of
-    the patch and of ``fluid.*``, shaken sideways for a while and then left to slosh freely."""
+    """The SPH ground-truth tank (scene kind ``sph_tank``): a settled box of fluid the size of the
+    patch, shaken sideways for a while and then left to slosh freely."""
 
     shake_accel: float = param(3.0, "Lateral (x) acceleration of the shake, m/s^2.", ge=0.0)
     shake_time: float = param(0.25, "Duration of the shake from frame 0, s.", ge=0.0)
+    spacing: float = param(
+        0.0,
+        "Particle spacing of the ground-truth tank, m (0: fluid.spacing). A reconstruction at "
+        "the same spacing starts from its particles (Eq. 7 by index); at another, from its own.",
+        ge=0.0,
+    )
+    depth: float = param(0.0, "Water depth of the tank, m (0: fluid.depth).", ge=0.0)
+    viscosity: float = param(
+        -1.0,
+        "Monaghan alpha of the ground-truth tank's fluid (-1: sph.viscosity, the model's own).",
+        ge=-1.0,
+    )
 
 
 @dataclass
@@ -178,7 +190,13 @@ class FluidConfig:
     )
     rest_level: float = param(0.0, "Height of the still surface (z), metres.")
     points_per_wavelength: float = param(
-        8.0, "spacing: auto puts this many particles on the finest wavelength.", ge=2.0
+        6.5, "spacing: auto puts this many particles on the finest wavelength.", ge=2.0
+    )
+    lag_pixels: float = param(
+        3.0,
+        "spacing: auto also keeps the guided fluid's lag behind the moving surface (about "
+        "V_rms * spacing / 0.25 m/s) under this many pixels, refining at most 2x; 0: no cap.",
+        ge=0.0,
     )
     spacing_bounds: list[float] = param([0.005, 0.1], "[min, max] of spacing: auto, metres.")
     depth_bounds: list[float] = param([0.04, 1.0], "[min, max] of depth: auto, metres.")
@@ -261,6 +279,12 @@ class GuidanceConfig:
     )
     settle_damping_time: float = param(
         0.05, "Time constant tau of the drag -v/tau applied while settling, s.", gt=0.0
+    )
+    preroll_time: float = param(
+        0.0,
+        "Seconds of guided steps towards frame 0's targets (held, V_g = 0, settling drag) "
+        "before the clock starts, so the fluid starts in frame 0's shape (0: the paper, flat).",
+        ge=0.0,
     )
     interpolate: bool = param(False, "Interpolate targets linearly between frames.")
 

@@ -65,8 +65,8 @@ from torchfluid.heightfield.two_scale import TwoScale
 from torchfluid.io.ply import write_ply
 from torchfluid.io.video import write_video
 from torchfluid.logging import RunLogger
-from torchfluid.metrics import depth_rmse, rmse
-from torchfluid.pipeline import FrameResult, HeightFields, Reconstructor
+from torchfluid.metrics import depth_rmse, material_depth_rmse, rmse
+from torchfluid.pipeline import FrameResult, HeightFields, Reconstructor, frame_problem
 from torchfluid.render.screen_space import (
     DetailComparison,
     detail_comparison,
@@ -85,7 +85,7 @@ from torchfluid.scenes.grid import sample_grid
 from torchfluid.sph.state import FluidState
 
 #: Version of the checkpoint layout (checked on resume).
-CHECKPOINT_FORMAT = 1
+CHECKPOINT_FORMAT = 2
 #: The error panel of render.mp4 shows ``|reconstruction - input|`` times this (clipped at 1).
 ERROR_GAIN = 4.0
 #: Longest side of the perspective view logged as ``frames/perspective``, pixels.
@@ -120,8 +120,23 @@ class GroundTruth:
     """What a synthetic input knows beyond its heights: particles, for simulated scenes."""
 
     scene: Any | None = None
-    particles: Any | None = None  # callable frame -> (N, 3) tensor, or None
-    initial_positions: torch.Tensor | None = None
+
+    @property
+    def particles(self) -> Any | None:
+        """Callable frame -> (N, 3) ground-truth particles, or None (analytic scenes, videos)."""
+        return getattr(self.scene, "particle_positions", None)
+
+    @property
+    def initial_positions(self) -> torch.Tensor | None:
+        """(N, 3) where the ground-truth particles started, or None. Simulated scenes run their
+        simulation on first use, so building a GroundTruth costs nothing."""
+        return getattr(self.scene, "initial_positions", None)
+
+    def shared_initial_positions(self, particles: int) -> torch.Tensor | None:
+        """The ground truth's settled particles for a reconstruction of ``particles`` particles
+        to start from (index-matched Eq. 7), or None when the sets differ (another spacing)."""
+        x = self.initial_positions
+        return x if x is not None and x.shape[0] == particles else None
 
 
 @dataclass
@@ -142,7 +157,8 @@ class RunProgress:
     Attributes:
         frames_done: frames reconstructed so far (the next frame's index).
         state: the fluid after the last frame done (after settling when none is).
-        static_z: (N,) particle heights of the settled fluid (the ``depth_rmse_static`` baseline).
+        static_positions: (N, 3) the settled fluid (the ``depth_rmse_static`` baseline, and the
+            material points of Eq. 7 when the ground truth has another particle set).
         target_offset: the Reconstructor's target offset, measured on the settled fluid.
         low_previous: (1, H, W) low field of the last frame done (for V_g), or None.
         frame_previous: (1, H, W) the last input frame (to spot a repeated, dropped frame).
@@ -153,7 +169,7 @@ class RunProgress:
 
     frames_done: int
     state: FluidState
-    static_z: Tensor
+    static_positions: Tensor
     target_offset: float
     low_previous: Tensor | None = None
     frame_previous: Tensor | None = None
@@ -210,7 +226,7 @@ def checkpoint_payload(progress: RunProgress, cfg: Config, complete: bool) -> di
             "positions": _cpu(s.positions), "velocities": _cpu(s.velocities),
             "densities": _cpu(s.densities), "time": float(s.time), "step": int(s.step),
         },
-        "static_z": _cpu(progress.static_z),
+        "static_positions": _cpu(progress.static_positions),
         "target_offset": float(progress.target_offset),
         "low_previous": _cpu(progress.low_previous),
         "frame_previous": _cpu(progress.frame_previous),
@@ -243,7 +259,8 @@ def progress_from_checkpoint(payload: dict[str, Any], device: torch.device) -> R
     t = payload["targets_previous"]
     targets = None if t is None else TargetParticles(on(t["positions"]), on(t["velocities"]))
     return RunProgress(
-        frames_done=payload["frames_done"], state=state, static_z=on(payload["static_z"]),
+        frames_done=payload["frames_done"], state=state,
+        static_positions=on(payload["static_positions"]),
         target_offset=payload["target_offset"], low_previous=on(payload["low_previous"]),
         frame_previous=on(payload["frame_previous"]),
         targets_previous=targets, log=FrameLog(list(payload["rows"])),
@@ -341,10 +358,7 @@ def _ground_truth(cfg: Config) -> GroundTruth:
         return GroundTruth()
     from torchfluid.scenes import build_scene
 
-    scene = build_scene(cfg)
-    particles = getattr(scene, "particle_positions", None)
-    initial = getattr(scene, "initial_positions", None)
-    return GroundTruth(scene, particles, initial)
+    return GroundTruth(build_scene(cfg))
 
 
 def frame_metrics(
@@ -353,9 +367,14 @@ def frame_metrics(
     truth: torch.Tensor | None,
     low: torch.Tensor,
     gt_particles: torch.Tensor | None,
-    static_z: torch.Tensor,
+    static_positions: torch.Tensor,
+    gt_initial: torch.Tensor | None = None,
 ) -> dict[str, Any]:
-    """The figures of one frame (None where the input gives no ground truth)."""
+    """The figures of one frame (None where the input gives no ground truth).
+
+    Eq. 7 matches particles by index when the reconstruction has the ground truth's particle
+    set, and by material point otherwise (``depth_matching``: index | material).
+    """
     cols = rec.columns
     surface = result.surface - rec.block.rest_level
     target_z = result.targets.positions[:, 2] - (rec.block.rest_level - rec.target_offset)
@@ -377,6 +396,7 @@ def frame_metrics(
         "truth_std": None,
         "depth_rmse": None,
         "depth_rmse_static": None,
+        "depth_matching": None,
     }
     if truth is not None:
         gt = sample_grid(truth[None], cols[:, 0], cols[:, 1], rec.pixel_size)[0]
@@ -385,9 +405,22 @@ def frame_metrics(
         row["heightfield_rmse"] = float(rmse(low_at, gt))
         row["truth_std"] = float(gt.double().std(unbiased=False))
     if gt_particles is not None:
-        z_gt = gt_particles[:, 2].to(result.state.positions)
-        row["depth_rmse"] = float(depth_rmse(z_gt, result.state.positions[:, 2]))
-        row["depth_rmse_static"] = float(depth_rmse(z_gt, static_z))
+        positions = result.state.positions
+        gt = gt_particles.to(positions)
+        if gt.shape == positions.shape:
+            row["depth_rmse"] = float(depth_rmse(gt, positions))
+            row["depth_rmse_static"] = float(depth_rmse(gt, static_positions))
+            row["depth_matching"] = "index"
+        elif gt_initial is not None:
+            x0 = gt_initial.to(positions)
+            h, box = rec.block.h, rec.solver.box
+            row["depth_rmse"] = float(
+                material_depth_rmse(gt, x0, positions, static_positions, h, box)
+            )
+            row["depth_rmse_static"] = float(
+                material_depth_rmse(gt, x0, static_positions, static_positions, h, box)
+            )
+            row["depth_matching"] = "material"
     return row
 
 
@@ -417,6 +450,7 @@ def summarize(
         "depth_rmse_rel_width": depth / width if depth is not None else None,
         "depth_rmse_static": static,
         "depth_rmse_gain": static / depth if depth and static is not None else None,
+        "depth_matching": log.rows[-1].get("depth_matching") if log.rows else None,
         "surface_rmse_mean": surface,
         "surface_rmse_rel": surface / truth_std if surface is not None and truth_std else None,
         "heightfield_rmse_mean": log.mean("heightfield_rmse"),
@@ -664,13 +698,18 @@ class ReconstructionRun:
             targets, problem = rec.frame_targets(
                 frame, p.frame_previous, fields, k, p.low_previous, p.targets_previous
             )
+            if index == 0:
+                p.state = rec.preroll(p.state, targets)
             result = rec.advance_frame(p.state, index, targets, p.targets_previous)
         if problem is not None:
             tqdm.write(f"torchfluid: warning: frame {index}: {problem}; previous targets held")
         sim_seconds = self.clock.seconds["guided_sph"]
         with self.clock("metrics"):
             gt_p = self.truth.particles(index) if self.truth.particles is not None else None
-            row = frame_metrics(rec, result, truth_heights, low, gt_p, p.static_z)
+            row = frame_metrics(
+                rec, result, truth_heights, low, gt_p, p.static_positions,
+                self.truth.initial_positions,
+            )
         view, perspective = None, None
         if out.render_video or _due(index, out.image_every):
             with self.clock("render"):
@@ -769,9 +808,9 @@ def _start(cfg: Config, rec: Reconstructor, truth: GroundTruth, checkpoint) -> R
         restore_rng_states(checkpoint["rng"])
         return progress
     t0 = time.perf_counter()
-    state = rec.initial_state(truth.initial_positions)
+    state = rec.initial_state(truth.shared_initial_positions(rec.block.particle_count()))
     return RunProgress(
-        frames_done=0, state=state, static_z=state.positions[:, 2].clone(),
+        frames_done=0, state=state, static_positions=state.positions.clone(),
         target_offset=rec.target_offset, settle_seconds=time.perf_counter() - t0,
     )
 
@@ -789,16 +828,29 @@ def _sized_block(
     frames, _ = next(input_chunks(cfg, device, truth.scene)[0])
     stage = build_stage(cfg, device)
     with torch.no_grad():
-        low = TwoScale.from_config(cfg.two_scale)(stage(frames)).low
-    choice = choose_size(cfg.fluid, low, float(info["pixel_size"]))
+        heights = stage(frames)
+        low = TwoScale.from_config(cfg.two_scale)(heights).low
+    valid = torch.tensor([
+        frame_problem(frames[k], frames[k - 1] if k else None, heights[k]) is None
+        for k in range(frames.shape[0])
+    ], device=low.device)
+    choice = choose_size(
+        cfg.fluid, low, float(info["pixel_size"]), float(info["fps"]), valid=valid
+    )
     h, w = info["frame_size"]
     ps = float(info["pixel_size"])
+    # A walled tank of given water depth keeps that depth exactly (see FluidBlock.fit).
     block = FluidBlock.fit(
         w * ps, h * ps, choice.spacing, choice.depth, cfg.fluid.rest_level,
         cfg.sph.smoothing_ratio, cfg.sph.periodic,
+        keep_depth=not cfg.sph.periodic and cfg.fluid.depth != "auto",
     )
-    tqdm.write(f"torchfluid: fluid sizing: {choice.reason} -> {block.particle_count()} particles")
-    return block, choice.reason
+    reason = (
+        f"{choice.reason} -> tiled: spacing {block.spacing:.4g} m, depth {block.depth:.4g} m, "
+        f"{block.particle_count()} particles"
+    )
+    tqdm.write(f"torchfluid: fluid sizing: {reason}")
+    return block, reason
 
 
 def _numbered_chunks(chunks) -> Iterator[tuple[int, Tensor, Tensor | None]]:
@@ -867,13 +919,13 @@ def reconstruct(
     """
     seed_everything(cfg.seed)
     device = resolve_device(cfg.device)
+    truth = _ground_truth(cfg)  # a bad scene config fails here, before any output is written
     run_dir = _open_run_dir(cfg, out, resume)
     checkpoint = _resume_checkpoint(run_dir) if resume else None
     if checkpoint is not None and checkpoint["complete"]:
         RenderFrames(run_dir, 1.0).remove()
         tqdm.write(f"torchfluid: {run_dir} is complete ({checkpoint['frames_done']} frames)")
         return run_dir
-    truth = _ground_truth(cfg)
     chunks, info = input_chunks(cfg, device, truth.scene)
     fps = float(info["fps"])
     block, sizing = _sized_block(cfg, device, truth, info)

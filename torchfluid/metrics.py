@@ -2,6 +2,8 @@
 
 * :func:`depth_rmse` - the paper's Eq. 7, RMSE of the vertical particle positions between ground
   truth and reconstruction, index-matched.
+* :func:`material_depth_rmse` - Eq. 7 between particle sets of different resolutions, matched by
+  material point (where each particle started).
 * :func:`rmse` - surface-height errors (scale-free SFS is fitted by
   :func:`torchfluid.heightfield.evaluate.fit_heights`).
 * :func:`image_psnr`, :func:`image_ssim` - rendered frame against input frame (kornia.metrics).
@@ -10,7 +12,11 @@
 from __future__ import annotations
 
 import kornia
+import torch
 from torch import Tensor
+
+from torchfluid.sph.kernels import cubic_spline
+from torchfluid.sph.neighbors import Box, minimum_image, neighbor_pairs
 
 
 def depth_rmse(z_ground_truth: Tensor, z_reconstructed: Tensor) -> Tensor:
@@ -32,6 +38,68 @@ def depth_rmse(z_ground_truth: Tensor, z_reconstructed: Tensor) -> Tensor:
     if z_ground_truth.ndim == 2:
         z_ground_truth, z_reconstructed = z_ground_truth[:, -1], z_reconstructed[:, -1]
     return rmse(z_ground_truth, z_reconstructed)
+
+
+def material_depth_rmse(
+    truth: Tensor, truth_initial: Tensor, reconstructed: Tensor, reconstructed_initial: Tensor,
+    h: float, box: Box | None = None,
+) -> Tensor:
+    """Eq. 7 when the two particle sets differ (another spacing): matched by material point.
+
+    A ground-truth particle that started at ``X`` is compared with the reconstructed fluid that
+    started at ``X``: the reconstruction's vertical displacements ``z - z0`` are interpolated at
+    ``X`` by a kernel-weighted linear least-squares fit (cubic spline of support ``h`` over the
+    reconstruction's initial positions; first order, so exact for a linear displacement field
+    also at the surface and the walls, where a plain kernel average is one-sided), and its height
+    there is ``X_z + dz(X)``. With the reconstruction at rest this is the ground truth's own
+    displacement, exactly as index matching gives.
+
+    Args:
+        truth: (N, 3) ground-truth positions now.
+        truth_initial: (N, 3) where they started.
+        reconstructed: (M, 3) reconstructed positions now.
+        reconstructed_initial: (M, 3) where they started.
+        h: interpolation support (the reconstruction's kernel radius), metres.
+        box: periodic axes wrap when given.
+
+    Raises:
+        ValueError: a ground-truth particle started farther than ``h`` from every reconstructed one.
+
+    >>> import torch
+    >>> x0 = torch.tensor([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]])
+    >>> moved = x0 + torch.tensor([0.0, 0.0, 0.02])  # the reconstruction rose by 2 cm
+    >>> round(float(material_depth_rmse(x0[:1], x0[:1], moved, x0, h=0.2)), 6)  # truth stayed
+    0.02
+    """
+    sets = {"truth": truth, "truth_initial": truth_initial, "reconstructed": reconstructed,
+            "reconstructed_initial": reconstructed_initial}
+    for name, t in sets.items():
+        if t.ndim != 2 or t.shape[1] != 3:
+            raise ValueError(f"{name} must be (N, 3) positions, got {tuple(t.shape)}")
+    if truth.shape != truth_initial.shape or reconstructed.shape != reconstructed_initial.shape:
+        raise ValueError("positions and initial positions must match in shape, per set")
+    x0 = reconstructed_initial.to(truth_initial)
+    dz = reconstructed[:, 2].to(truth_initial) - x0[:, 2]
+    j, i = neighbor_pairs(x0, truth_initial, h, box=box)  # (reconstructed j, truth i)
+    offset = minimum_image(x0[j] - truth_initial[i], box) / h  # scaled: a well-posed fit
+    w = cubic_spline(offset.norm(dim=1) * h, h, 3)
+    n = truth.shape[0]
+    total = torch.zeros(n, dtype=w.dtype, device=w.device).index_add_(0, i, w)
+    if not bool((total > 0).all()):
+        lonely = int((total <= 0).sum())
+        raise ValueError(f"{lonely} ground-truth particles have no reconstructed particle within h")
+    # Per truth particle, dz(X + r) ~ a + b . r by weighted least squares; dz(X) = a.
+    basis = torch.cat([torch.ones_like(w)[:, None], offset], dim=1)  # (pairs, 4)
+    normal = torch.zeros(n, 16, dtype=w.dtype, device=w.device).index_add_(
+        0, i, (w[:, None, None] * basis[:, :, None] * basis[:, None, :]).reshape(-1, 16)
+    ).reshape(n, 4, 4)
+    rhs = torch.zeros(n, 4, dtype=w.dtype, device=w.device).index_add_(
+        0, i, (w * dz[j])[:, None] * basis
+    )
+    # A small ridge on the slope terms keeps a particle with coplanar neighbours to the average.
+    ridge = 1e-6 * total[:, None, None] * torch.diag(w.new_tensor([0.0, 1.0, 1.0, 1.0]))
+    moved = torch.linalg.solve(normal + ridge, rhs[..., None])[:, 0, 0]
+    return rmse(truth[:, 2], truth_initial[:, 2] + moved)
 
 
 def rmse(a: Tensor, b: Tensor) -> Tensor:

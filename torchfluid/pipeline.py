@@ -264,6 +264,32 @@ class Reconstructor:
         return held, problem
 
     @torch.no_grad()
+    def preroll(self, state: FluidState, targets: TargetParticles) -> FluidState:
+        """``guidance.preroll_time`` seconds of guided steps towards ``targets`` held still
+        (V_g = 0) under the settling drag, then the clock set back to where it was.
+
+        The paper starts guiding a flat, settled fluid at frame 0, so the first frames carry the
+        whole of frame 0's displacement while the fluid catches up (at a rate set by w_a, which
+        scales with 1/h: a coarse fluid lags longest). The pre-roll starts it in frame 0's shape.
+        """
+        g = self.cfg.guidance
+        if g.preroll_time <= 0:
+            return state
+        self.reset_solver_caches()
+        held = TargetParticles(targets.positions, torch.zeros_like(targets.velocities))
+        pairs = TargetPairs(self.weights.h, PAIR_SKIN * self.weights.h, self.solver.box)
+        guide = guidance_hook(held, self.weights, self.solver, pairs, [])
+        rate = 1.0 / g.settle_damping_time
+
+        def external(s: FluidState, densities: Tensor) -> Tensor:
+            return guide(s, densities) - rate * s.velocities
+
+        rolled, _ = self.solver.advance(
+            state, g.preroll_time, dt_max=self.schedule.dt, external_acceleration=external
+        )
+        return rolled.replace(time=state.time, step=state.step)
+
+    @torch.no_grad()
     def advance_frame(
         self, state: FluidState, frame: int, targets: TargetParticles,
         previous: TargetParticles | None = None,

@@ -138,10 +138,39 @@ def test_sph_tank_twin_is_exact_without_jitter_and_drifts_with_it():
     from torchfluid.scenes.sph_tank import SphTankScene
 
     cfg = load_config("configs/sph_tank.yaml", [
-        "scene.frames=3", "scene.resolution=16", "fluid.spacing=0.06", "guidance.settle_time=0.05",
+        "scene.frames=3", "scene.resolution=16", "scene.tank.spacing=0.06",
+        "guidance.settle_time=0.05",
     ])
     scene = SphTankScene(cfg)
     assert max(scene.twin_depth_rmse(0.0)) < 1e-6  # deterministic, up to summation order
     jittered = scene.twin_depth_rmse(1e-3)
     assert jittered[0] == pytest.approx(1e-3, rel=0.1)  # the jitter itself, Gaussian per axis
     assert all(e > 0 for e in jittered)
+
+
+@pytest.mark.parametrize("spacing, matching", [(0.06, "index"), (0.09, "material")])
+def test_sph_tank_reconstruction_at_any_spacing(tmp_path, spacing, matching):
+    """At the tank's spacing Eq. 7 matches particles by index; at another, by material point."""
+    from torchfluid.experiment import reconstruct
+    from torchfluid.runtime import read_json
+
+    cfg = load_config("configs/sph_tank.yaml", [
+        "scene.frames=3", "scene.resolution=16", "scene.tank.spacing=0.06",
+        f"fluid.spacing={spacing}", "guidance.settle_time=0.05", "output.render_video=false",
+        "output.image_every=0",
+    ])
+    metrics = read_json(reconstruct(cfg, tmp_path / "run", progress=False) / "metrics.json")
+    rows = metrics["frames"]
+    assert [r["depth_matching"] for r in rows] == [matching] * 3
+    assert metrics["summary"]["depth_matching"] == matching
+    assert rows[0]["depth_rmse_static"] == pytest.approx(0.0, abs=1e-6)  # frame 0: truth at rest
+    assert all(0 <= r["depth_rmse"] < 0.05 for r in rows)
+
+
+def test_sph_tank_needs_its_spacing_when_the_fluid_is_auto():
+    from torchfluid.errors import ConfigError
+    from torchfluid.scenes.sph_tank import SphTankScene
+
+    cfg = load_config("configs/sph_tank.yaml", ["scene.tank.spacing=0"])
+    with pytest.raises(ConfigError, match="scene.tank.spacing"):
+        SphTankScene(cfg)

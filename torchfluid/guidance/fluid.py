@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -52,16 +53,32 @@ class FluidBlock:
         rest_level: float,
         smoothing_ratio: float,
         periodic: bool,
+        keep_depth: bool = False,
     ) -> FluidBlock:
         """The block nearest to the requested spacing and depth that tiles the patch.
 
+        With ``keep_depth`` the spacing is the one nearest to the request (by ratio, within a
+        factor 2) that tiles the depth as well, to 1 %: a tank of known water depth is modelled
+        with its own volume of water (otherwise the depth is rounded to whole layers).
+
         >>> round(FluidBlock.fit(1.0, 1.0, 0.03, 0.2, 0.0, 2.0, True).spacing, 6)  # 33 per side
         0.030303
+        >>> b = FluidBlock.fit(0.6, 0.6, 0.033, 0.18, 0.0, 2.0, False, keep_depth=True)
+        >>> round(b.spacing, 6), round(b.depth, 6)  # 20 per side, 6 layers
+        (0.03, 0.18)
         """
         if spacing <= 0 or depth <= 0:
             raise ConfigError(f"fluid spacing and depth must be > 0, got {spacing}, {depth}")
-        n = max(2, round(min(extent_x, extent_y) / spacing))
-        s = min(extent_x, extent_y) / n
+        side = min(extent_x, extent_y)
+        n = max(2, round(side / spacing))
+        if keep_depth:
+            tiling = [
+                k for k in range(max(2, n // 2), 2 * n + 1)
+                if abs(round(depth * k / side) * side / k - depth) <= 0.01 * depth
+            ]
+            if tiling:
+                n = min(tiling, key=lambda k: abs(math.log(k * spacing / side)))
+        s = side / n
         layers = max(2, round(depth / s))
         if layers * s > 10 * max(extent_x, extent_y):
             raise ConfigError(f"fluid depth {depth} m is out of proportion to the patch")

@@ -1,12 +1,16 @@
 """``sph_tank``: an SPH-simulated ground truth (the paper's Fig. 2 and Table 1).
 
-A box of fluid the size of the patch (``scene.extent`` square, ``fluid.depth`` deep, particles at
-``fluid.spacing``) settles in a walled tank; from frame 0 it is shaken sideways
-(``scene.tank.shake_accel`` along x for ``scene.tank.shake_time`` seconds) and then sloshes
-freely. Its surface over every pixel (:func:`torchfluid.surface.surface_height`) is the ground
-truth height field, rendered to video by the Lambertian camera like any scene; the particle
-states of every frame are kept for Eq. 7. A reconstruction starts from the same settled particle
-set (:attr:`SphTankScene.initial_positions`), so particles are matched by index.
+A box of fluid the size of the patch (``scene.extent`` square, ``scene.tank.depth`` deep,
+particles at ``scene.tank.spacing``; each 0 takes ``fluid.*``) settles in a walled tank; from
+frame 0 it is shaken sideways (``scene.tank.shake_accel`` along x for ``scene.tank.shake_time``
+seconds) and then sloshes freely. Its surface over every pixel
+(:func:`torchfluid.surface.surface_height`) is the ground truth height field, rendered to video
+by the Lambertian camera like any scene; the particle states of every frame are kept for Eq. 7.
+
+A reconstruction with the tank's particle set (same spacing and depth) starts from the same
+settled particles (:attr:`SphTankScene.initial_positions`), matched by index as in the paper. One
+at another spacing (``fluid.spacing: auto``, a spacing sweep) starts from its own settled
+lattice, and Eq. 7 matches by material point (:func:`torchfluid.metrics.material_depth_rmse`).
 
 The simulation runs once, on first use, on the CPU in float32.
 """
@@ -36,16 +40,25 @@ class SphTankScene(Scene):
         s = cfg.scene
         if cfg.sph.periodic:
             raise ConfigError("scene.kind sph_tank is a walled tank: set sph.periodic: false")
-        if cfg.fluid.spacing == "auto" or cfg.fluid.depth == "auto":
-            raise ConfigError("scene.kind sph_tank needs fluid.spacing and fluid.depth in metres")
+        spacing = s.tank.spacing or cfg.fluid.spacing
+        depth = s.tank.depth or cfg.fluid.depth
+        if spacing == "auto" or depth == "auto":
+            raise ConfigError(
+                "scene.kind sph_tank needs the tank's particle spacing and water depth in metres: "
+                "set scene.tank.spacing and scene.tank.depth (or fluid.spacing and fluid.depth)"
+            )
         super().__init__(
             name="sph_tank", extent=s.extent, resolution=s.resolution, frames=s.frames,
             fps=s.fps, light=Light(cfg.light.tilt_deg, cfg.light.slant_deg), shading=s.shading,
             seed=s.seed, faults=s.faults,
         )
-        self.cfg = cfg
-        self.block = block_from_config(replace(cfg, sph=replace(cfg.sph, periodic=False)),
-                                       s.extent, s.extent)
+        alpha = cfg.sph.viscosity if s.tank.viscosity < 0 else s.tank.viscosity
+        # The tank's own fluid: particle set, depth and viscosity (each defaults to the model's).
+        self.cfg = replace(
+            cfg, sph=replace(cfg.sph, periodic=False, viscosity=alpha),
+            fluid=replace(cfg.fluid, spacing=float(spacing), depth=float(depth)),
+        )
+        self.block = block_from_config(self.cfg, s.extent, s.extent)
         self._positions: Tensor | None = None  # (T, N, 3)
         self._heights: Tensor | None = None  # (T, 1, H, W)
         self._initial: Tensor | None = None
@@ -109,7 +122,8 @@ class SphTankScene(Scene):
 
     @property
     def initial_positions(self) -> Tensor:
-        """(N, 3) the settled particle set both ground truth and reconstruction start from."""
+        """(N, 3) the settled particle set the ground truth starts from (and a reconstruction
+        with the same particle set)."""
         self._simulate()
         return self._initial
 
