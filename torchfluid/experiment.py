@@ -417,9 +417,7 @@ def frame_metrics(
             row["depth_rmse"] = float(
                 material_depth_rmse(gt, x0, positions, static_positions, h, box)
             )
-            row["depth_rmse_static"] = float(
-                material_depth_rmse(gt, x0, static_positions, static_positions, h, box)
-            )
+            row["depth_rmse_static"] = float(depth_rmse(gt, x0))  # at rest: where it started
             row["depth_matching"] = "material"
     return row
 

@@ -174,3 +174,17 @@ def test_sph_tank_needs_its_spacing_when_the_fluid_is_auto():
     cfg = load_config("configs/sph_tank.yaml", ["scene.tank.spacing=0"])
     with pytest.raises(ConfigError, match="scene.tank.spacing"):
         SphTankScene(cfg)
+
+
+def test_sph_tank_fluid_can_differ_from_the_model():
+    """scene.tank.*: the truth's own spacing and viscosity (model error studies)."""
+    from torchfluid.scenes.sph_tank import SphTankScene
+
+    cfg = load_config("configs/sph_tank.yaml", [
+        "scene.tank.spacing=0.06", "scene.tank.viscosity=0.5", "fluid.spacing=0.04",
+    ])
+    scene = SphTankScene(cfg)
+    assert scene.block.spacing == pytest.approx(0.06)
+    assert scene.cfg.sph.viscosity == 0.5 and cfg.sph.viscosity == 0.2
+    default = SphTankScene(load_config("configs/sph_tank.yaml", ["scene.tank.spacing=0.06"]))
+    assert default.cfg.sph.viscosity == cfg.sph.viscosity  # -1: the model's own
