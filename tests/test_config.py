@@ -96,3 +96,13 @@ def test_extends_loop_is_an_error(tmp_path):
 def test_every_field_has_a_doc():
     rows = describe()
     assert rows and all(doc for _, _, doc in rows), [k for k, _, d in rows if not d]
+
+
+def test_cli_set_takes_several_overrides_per_flag(capsys):
+    from torchfluid.cli import main
+
+    code = main(["config", "configs/gentle_waves.yaml", "--set", "sph.cfl=0.3", "seed=7",
+                 "--set", "guidance.w_a=2"])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert "cfl: 0.3" in out and "seed: 7" in out and "w_a: 2.0" in out

@@ -29,10 +29,11 @@ def _add_config_args(p: argparse.ArgumentParser, video: bool = True) -> None:
     p.add_argument(
         "--set",
         dest="overrides",
-        action="append",
+        action="extend",
+        nargs="+",
         default=[],
         metavar="KEY=VALUE",
-        help="override a config value, e.g. --set sph.cfl=0.3 (repeatable)",
+        help="override a config value, e.g. --set sph.cfl=0.3 (repeatable, several per --set)",
     )
 
 
