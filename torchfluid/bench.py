@@ -88,12 +88,11 @@ def bench_tank(quick: bool, device: torch.device) -> dict:
     overrides = ["scene.frames=3", "scene.resolution=32", "guidance.settle_time=0.05",
                  "scene.tank.spacing=0.06"] if quick else []
     # Table 1 is the paper's protocol: the reconstruction starts from the tank's own particles.
-    tank = load_config(CONFIGS / "sph_tank.yaml", overrides)
-    overrides = [*overrides, f"fluid.spacing={tank.scene.tank.spacing or tank.fluid.spacing}",
-                 f"fluid.depth={tank.scene.tank.depth or tank.fluid.depth}"]
+    scene = SphTankScene(load_config(CONFIGS / "sph_tank.yaml", overrides))
+    overrides = [*overrides, f"fluid.spacing={scene.block.spacing}",
+                 f"fluid.depth={scene.block.depth}"]
     metrics = _run("sph_tank", overrides, device)
     paper = _run("sph_tank", [*overrides, *PAPER_GUIDANCE], device)
-    scene = SphTankScene(load_config(CONFIGS / "sph_tank.yaml", overrides))
     twins = [scene.twin_depth_rmse(eps) for eps in TWIN_PERTURBATIONS]
     frames = [
         {

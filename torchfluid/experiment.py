@@ -65,7 +65,7 @@ from torchfluid.heightfield.two_scale import TwoScale
 from torchfluid.io.ply import write_ply
 from torchfluid.io.video import write_video
 from torchfluid.logging import RunLogger
-from torchfluid.metrics import depth_rmse, material_depth_rmse, rmse
+from torchfluid.metrics import MaterialMatch, depth_rmse, rmse
 from torchfluid.pipeline import FrameResult, HeightFields, Reconstructor, frame_problem
 from torchfluid.render.screen_space import (
     DetailComparison,
@@ -368,12 +368,12 @@ def frame_metrics(
     low: torch.Tensor,
     gt_particles: torch.Tensor | None,
     static_positions: torch.Tensor,
-    gt_initial: torch.Tensor | None = None,
+    material: MaterialMatch | None = None,
 ) -> dict[str, Any]:
     """The figures of one frame (None where the input gives no ground truth).
 
     Eq. 7 matches particles by index when the reconstruction has the ground truth's particle
-    set, and by material point otherwise (``depth_matching``: index | material).
+    set, and by material point (``material``) otherwise (``depth_matching``: index | material).
     """
     cols = rec.columns
     surface = result.surface - rec.block.rest_level
@@ -411,13 +411,10 @@ def frame_metrics(
             row["depth_rmse"] = float(depth_rmse(gt, positions))
             row["depth_rmse_static"] = float(depth_rmse(gt, static_positions))
             row["depth_matching"] = "index"
-        elif gt_initial is not None:
-            x0 = gt_initial.to(positions)
-            h, box = rec.block.h, rec.solver.box
-            row["depth_rmse"] = float(
-                material_depth_rmse(gt, x0, positions, static_positions, h, box)
-            )
-            row["depth_rmse_static"] = float(depth_rmse(gt, x0))  # at rest: where it started
+        elif material is not None:
+            row["depth_rmse"] = float(material.depth_rmse(gt, positions))
+            # At rest the reconstruction has not moved: the truth against where it started.
+            row["depth_rmse_static"] = float(depth_rmse(gt, material.truth_initial))
             row["depth_matching"] = "material"
     return row
 
@@ -681,6 +678,14 @@ class ReconstructionRun:
         # the earlier attempts' events from that frame on.
         self.logger = RunLogger(run_dir, purge_step=progress.frames_done)
         self.video = RenderFrames(run_dir, fps)
+        # Eq. 7 by material point when the ground truth has another particle set: the
+        # interpolation depends on the two initial sets only, so it is built once per run.
+        x0 = truth.initial_positions
+        static = progress.static_positions
+        self.material = (
+            MaterialMatch.build(x0.to(static), static, rec.block.h, rec.solver.box)
+            if x0 is not None and x0.shape != static.shape else None
+        )
 
     def frame(self, frame: Tensor, fields: HeightFields, k: int, truth_heights, hf_seconds: float):
         """Reconstruct video frame ``progress.frames_done`` (chunk row ``k``) and write it out.
@@ -705,8 +710,7 @@ class ReconstructionRun:
         with self.clock("metrics"):
             gt_p = self.truth.particles(index) if self.truth.particles is not None else None
             row = frame_metrics(
-                rec, result, truth_heights, low, gt_p, p.static_positions,
-                self.truth.initial_positions,
+                rec, result, truth_heights, low, gt_p, p.static_positions, self.material
             )
         view, perspective = None, None
         if out.render_video or _due(index, out.image_every):

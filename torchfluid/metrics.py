@@ -2,14 +2,16 @@
 
 * :func:`depth_rmse` - the paper's Eq. 7, RMSE of the vertical particle positions between ground
   truth and reconstruction, index-matched.
-* :func:`material_depth_rmse` - Eq. 7 between particle sets of different resolutions, matched by
-  material point (where each particle started).
+* :class:`MaterialMatch` / :func:`material_depth_rmse` - Eq. 7 between particle sets of different
+  resolutions, matched by material point (where each particle started).
 * :func:`rmse` - surface-height errors (scale-free SFS is fitted by
   :func:`torchfluid.heightfield.evaluate.fit_heights`).
 * :func:`image_psnr`, :func:`image_ssim` - rendered frame against input frame (kornia.metrics).
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import kornia
 import torch
@@ -40,11 +42,9 @@ def depth_rmse(z_ground_truth: Tensor, z_reconstructed: Tensor) -> Tensor:
     return rmse(z_ground_truth, z_reconstructed)
 
 
-def material_depth_rmse(
-    truth: Tensor, truth_initial: Tensor, reconstructed: Tensor, reconstructed_initial: Tensor,
-    h: float, box: Box | None = None,
-) -> Tensor:
-    """Eq. 7 when the two particle sets differ (another spacing): matched by material point.
+@dataclass(frozen=True)
+class MaterialMatch:
+    """Eq. 7 between particle sets that differ (another spacing), matched by material point.
 
     A ground-truth particle that started at ``X`` is compared with the reconstructed fluid that
     started at ``X``: the reconstruction's vertical displacements ``z - z0`` are interpolated at
@@ -54,6 +54,92 @@ def material_depth_rmse(
     there is ``X_z + dz(X)``. With the reconstruction at rest this is the ground truth's own
     displacement, exactly as index matching gives.
 
+    The fit is linear in the displacements, so it is built once from the two initial sets
+    (:meth:`build`) as ``dz(X_i) = sum_j coef_ij dz_j`` and applied to every frame.
+
+    Attributes:
+        truth_initial: (N, 3) where the ground-truth particles started.
+        reconstructed_initial: (M, 3) where the reconstructed ones started.
+        i: (P,) ground-truth index of each pair.
+        j: (P,) reconstructed index of each pair.
+        coef: (P,) interpolation weight of each pair.
+
+    >>> import torch
+    >>> x0 = torch.tensor([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]])
+    >>> match = MaterialMatch.build(x0[:1], x0, h=0.2)
+    >>> moved = x0 + torch.tensor([0.0, 0.0, 0.02])  # the reconstruction rose by 2 cm
+    >>> round(float(match.depth_rmse(x0[:1], moved)), 6)  # the truth stayed put
+    0.02
+    """
+
+    truth_initial: Tensor
+    reconstructed_initial: Tensor
+    i: Tensor
+    j: Tensor
+    coef: Tensor
+
+    @classmethod
+    def build(
+        cls, truth_initial: Tensor, reconstructed_initial: Tensor, h: float,
+        box: Box | None = None,
+    ) -> MaterialMatch:
+        """The interpolation from the reconstruction's initial set to the truth's.
+
+        Raises:
+            ValueError: a position set is not (N, 3), or a ground-truth particle started farther
+                than ``h`` from every reconstructed one.
+        """
+        for name, t in (("truth_initial", truth_initial),
+                        ("reconstructed_initial", reconstructed_initial)):
+            _check_positions(name, t)
+        x_t = truth_initial
+        x_r = reconstructed_initial.to(x_t)
+        j, i = neighbor_pairs(x_r, x_t, h, box=box)  # (reconstructed j, truth i)
+        offset = minimum_image(x_r[j] - x_t[i], box) / h  # scaled: a well-posed fit
+        w = cubic_spline(offset.norm(dim=1) * h, h, 3)
+        n = x_t.shape[0]
+        total = torch.zeros(n, dtype=w.dtype, device=w.device).index_add_(0, i, w)
+        if not bool((total > 0).all()):
+            lonely = int((total <= 0).sum())
+            raise ValueError(
+                f"{lonely} ground-truth particles have no reconstructed particle within h"
+            )
+        # Per truth particle, dz(X + r) ~ a + b . r by weighted least squares; dz(X) = a, which
+        # is row 0 of the (symmetric) normal matrix's inverse applied to sum_j w_j basis_j dz_j.
+        basis = torch.cat([torch.ones_like(w)[:, None], offset], dim=1)  # (pairs, 4)
+        normal = torch.zeros(n, 16, dtype=w.dtype, device=w.device).index_add_(
+            0, i, (w[:, None, None] * basis[:, :, None] * basis[:, None, :]).reshape(-1, 16)
+        ).reshape(n, 4, 4)
+        # A small ridge on the slope terms keeps a particle with coplanar neighbours to the mean.
+        ridge = 1e-6 * total[:, None, None] * torch.diag(w.new_tensor([0.0, 1.0, 1.0, 1.0]))
+        e0 = torch.zeros(n, 4, 1, dtype=w.dtype, device=w.device)
+        e0[:, 0] = 1.0
+        row0 = torch.linalg.solve(normal + ridge, e0)[..., 0]  # (n, 4)
+        coef = w * (basis * row0[i]).sum(dim=1)
+        return cls(x_t, x_r, i, j, coef)
+
+    def depth_rmse(self, truth: Tensor, reconstructed: Tensor) -> Tensor:
+        """Eq. 7 of ``truth`` (N, 3) against ``reconstructed`` (M, 3) positions now."""
+        _check_positions("truth", truth)
+        _check_positions("reconstructed", reconstructed)
+        if truth.shape != self.truth_initial.shape:
+            raise ValueError(f"truth must be {tuple(self.truth_initial.shape)}, "
+                             f"got {tuple(truth.shape)}")
+        if reconstructed.shape != self.reconstructed_initial.shape:
+            raise ValueError(f"reconstructed must be {tuple(self.reconstructed_initial.shape)}, "
+                             f"got {tuple(reconstructed.shape)}")
+        dz = reconstructed[:, 2].to(self.coef) - self.reconstructed_initial[:, 2].to(self.coef)
+        moved = torch.zeros(truth.shape[0], dtype=self.coef.dtype, device=self.coef.device)
+        moved.index_add_(0, self.i, self.coef * dz[self.j])
+        return rmse(truth[:, 2], self.truth_initial[:, 2] + moved)
+
+
+def material_depth_rmse(
+    truth: Tensor, truth_initial: Tensor, reconstructed: Tensor, reconstructed_initial: Tensor,
+    h: float, box: Box | None = None,
+) -> Tensor:
+    """:class:`MaterialMatch` built and applied once (one frame).
+
     Args:
         truth: (N, 3) ground-truth positions now.
         truth_initial: (N, 3) where they started.
@@ -61,45 +147,14 @@ def material_depth_rmse(
         reconstructed_initial: (M, 3) where they started.
         h: interpolation support (the reconstruction's kernel radius), metres.
         box: periodic axes wrap when given.
-
-    Raises:
-        ValueError: a ground-truth particle started farther than ``h`` from every reconstructed one.
-
-    >>> import torch
-    >>> x0 = torch.tensor([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]])
-    >>> moved = x0 + torch.tensor([0.0, 0.0, 0.02])  # the reconstruction rose by 2 cm
-    >>> round(float(material_depth_rmse(x0[:1], x0[:1], moved, x0, h=0.2)), 6)  # truth stayed
-    0.02
     """
-    sets = {"truth": truth, "truth_initial": truth_initial, "reconstructed": reconstructed,
-            "reconstructed_initial": reconstructed_initial}
-    for name, t in sets.items():
-        if t.ndim != 2 or t.shape[1] != 3:
-            raise ValueError(f"{name} must be (N, 3) positions, got {tuple(t.shape)}")
-    if truth.shape != truth_initial.shape or reconstructed.shape != reconstructed_initial.shape:
-        raise ValueError("positions and initial positions must match in shape, per set")
-    x0 = reconstructed_initial.to(truth_initial)
-    dz = reconstructed[:, 2].to(truth_initial) - x0[:, 2]
-    j, i = neighbor_pairs(x0, truth_initial, h, box=box)  # (reconstructed j, truth i)
-    offset = minimum_image(x0[j] - truth_initial[i], box) / h  # scaled: a well-posed fit
-    w = cubic_spline(offset.norm(dim=1) * h, h, 3)
-    n = truth.shape[0]
-    total = torch.zeros(n, dtype=w.dtype, device=w.device).index_add_(0, i, w)
-    if not bool((total > 0).all()):
-        lonely = int((total <= 0).sum())
-        raise ValueError(f"{lonely} ground-truth particles have no reconstructed particle within h")
-    # Per truth particle, dz(X + r) ~ a + b . r by weighted least squares; dz(X) = a.
-    basis = torch.cat([torch.ones_like(w)[:, None], offset], dim=1)  # (pairs, 4)
-    normal = torch.zeros(n, 16, dtype=w.dtype, device=w.device).index_add_(
-        0, i, (w[:, None, None] * basis[:, :, None] * basis[:, None, :]).reshape(-1, 16)
-    ).reshape(n, 4, 4)
-    rhs = torch.zeros(n, 4, dtype=w.dtype, device=w.device).index_add_(
-        0, i, (w * dz[j])[:, None] * basis
-    )
-    # A small ridge on the slope terms keeps a particle with coplanar neighbours to the average.
-    ridge = 1e-6 * total[:, None, None] * torch.diag(w.new_tensor([0.0, 1.0, 1.0, 1.0]))
-    moved = torch.linalg.solve(normal + ridge, rhs[..., None])[:, 0, 0]
-    return rmse(truth[:, 2], truth_initial[:, 2] + moved)
+    match = MaterialMatch.build(truth_initial, reconstructed_initial, h, box)
+    return match.depth_rmse(truth, reconstructed)
+
+
+def _check_positions(name: str, t: Tensor) -> None:
+    if t.ndim != 2 or t.shape[1] != 3:
+        raise ValueError(f"{name} must be (N, 3) positions, got {tuple(t.shape)}")
 
 
 def rmse(a: Tensor, b: Tensor) -> Tensor:

@@ -279,14 +279,8 @@ class Reconstructor:
         held = TargetParticles(targets.positions, torch.zeros_like(targets.velocities))
         pairs = TargetPairs(self.weights.h, PAIR_SKIN * self.weights.h, self.solver.box)
         guide = guidance_hook(held, self.weights, self.solver, pairs, [])
-        rate = 1.0 / g.settle_damping_time
-
-        def external(s: FluidState, densities: Tensor) -> Tensor:
-            return guide(s, densities) - rate * s.velocities
-
-        rolled, _ = self.solver.advance(
-            state, g.preroll_time, dt_max=self.schedule.dt, external_acceleration=external
-        )
+        rolled = settle(self.solver, state, g, pull=guide, seconds=g.preroll_time,
+                        dt_max=self.schedule.dt)
         return rolled.replace(time=state.time, step=state.step)
 
     @torch.no_grad()

@@ -11,7 +11,7 @@ from torch import Tensor
 from torchfluid.config import Config, GuidanceConfig
 from torchfluid.errors import ConfigError
 from torchfluid.sph.neighbors import Box
-from torchfluid.sph.solver import WCSPHSolver
+from torchfluid.sph.solver import ExternalAcceleration, WCSPHSolver
 from torchfluid.sph.state import FluidState, lattice_block
 
 #: Height of the tank walls above the rest level, in fluid depths (room for the waves).
@@ -124,22 +124,32 @@ class FluidBlock:
         )
 
 
-def settle(solver: WCSPHSolver, state: FluidState, cfg: GuidanceConfig) -> FluidState:
-    """Let the unguided fluid reach equilibrium: ``cfg.settle_time`` seconds in steps of at most
+def settle(
+    solver: WCSPHSolver,
+    state: FluidState,
+    cfg: GuidanceConfig,
+    pull: ExternalAcceleration | None = None,
+    seconds: float | None = None,
+    dt_max: float | None = None,
+) -> FluidState:
+    """Let the fluid reach equilibrium: ``cfg.settle_time`` seconds in steps of at most
     ``cfg.settle_dt`` (the stability bound still applies), under a drag ``-v / tau``.
 
     Settling only prepares the initial state: the drag removes the acoustic and sloshing
     oscillations of a lattice released under gravity, which artificial viscosity alone damps
-    over many seconds.
+    over many seconds. ``pull`` adds an external acceleration (the pre-roll's held targets), and
+    ``seconds`` / ``dt_max`` replace the config's duration and step.
     """
-    if cfg.settle_time <= 0:
+    seconds = cfg.settle_time if seconds is None else seconds
+    if seconds <= 0:
         return state
     rate = 1.0 / cfg.settle_damping_time
 
     def drag(s: FluidState, densities: Tensor) -> Tensor:
-        return s.velocities * (-rate)
+        a = s.velocities * (-rate)
+        return a if pull is None else a + pull(s, densities)
 
-    state, _ = solver.advance(state, cfg.settle_time, dt_max=cfg.settle_dt,
+    state, _ = solver.advance(state, seconds, dt_max=cfg.settle_dt if dt_max is None else dt_max,
                               external_acceleration=drag)
     return state
 
