@@ -10,7 +10,7 @@ import torch
 
 from torchfluid.config import SPHConfig
 from torchfluid.errors import SimulationDiverged, UserError
-from torchfluid.sph.solver import StepStats, WCSPHSolver, tait_pressure
+from torchfluid.sph.solver import StepStats, WCSPHSolver, columns, guard_figures, tait_pressure
 from torchfluid.sph.state import FluidState
 
 needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
@@ -116,6 +116,31 @@ def test_nan_is_caught_by_the_guard():
     bad = FluidState(state.positions, state.velocities * float("nan"))
     with pytest.raises(SimulationDiverged, match="NaN"):
         solver.step(bad, dt=1e-4)
+
+
+def test_guard_figures_are_the_extremes_and_flag_non_finite_states():
+    x = torch.tensor([[0.5, 0.5], [1.5, 0.5], [-0.2, 2.0]])
+    v = torch.tensor([[3.0, 4.0], [0.0, 1.0], [0.0, 0.0]])
+    figures = guard_figures(columns(x), columns(v)).tolist()
+    assert figures == pytest.approx([-0.2, 0.5, 1.5, 2.0, 25.0])
+    for bad_x, bad_v in [(x.index_fill(0, torch.tensor([1]), math.inf), v),
+                         (x, v.index_fill(0, torch.tensor([2]), math.nan))]:
+        assert not bool(torch.isfinite(guard_figures(columns(bad_x), columns(bad_v))).all())
+
+
+def test_a_particle_beyond_a_wall_is_caught_by_the_guard():
+    solver, state = small_tank(2, max_failures=0)
+    x = state.positions.clone()
+    x[0, 0] = -0.05  # 2.5 spacings beyond the left wall
+    with pytest.raises(SimulationDiverged, match="1 particles crossed a wall"):
+        solver.step(FluidState(x, state.velocities), dt=1e-5)
+
+
+def test_escaped_counts_particles_beyond_the_walls_not_above_an_open_top():
+    solver, state = small_tank(2)
+    x = torch.tensor([[0.1, 0.1], [-0.05, 0.1], [0.1, 5.0], [0.1, -0.05], [0.1, 0.1]])
+    assert int(solver.escaped(x)) == 2  # left wall and floor, by more than a spacing; not the top
+    assert int(solver.escaped(x, tolerance=0.1)) == 0
 
 
 def test_dt_min_hit_is_reported():

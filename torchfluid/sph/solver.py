@@ -39,6 +39,7 @@ Example:
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -54,6 +55,7 @@ from torchfluid.sph.kernels import cubic_spline, cubic_spline_grad_factor
 from torchfluid.sph.neighbors import (
     Box,
     NeighborList,
+    _sum_squares,
     build_neighbor_list,
     update_neighbor_list,
     wrap_positions,
@@ -106,6 +108,27 @@ class StepStats:
     rollbacks: int
     rebuilt: bool
     failure: str = ""
+
+
+def columns(t: Tensor) -> Tensor:
+    """``t`` (N, d) as a contiguous (d, N) tensor: the layout of the compiled passes.
+
+    Stacking the columns is about 3x faster than ``t.t().contiguous()`` on CPU.
+    """
+    return torch.stack(t.unbind(1))
+
+
+def guard_figures(x_t: Tensor, v_t: Tensor) -> Tensor:
+    """What the divergence guard reads of a candidate state (positions and velocities as (d, N)
+    :func:`columns`), in one tensor of 2 d + 1: the smallest and the largest coordinate per
+    axis, then the largest squared speed. NaN or inf anywhere makes some figure non-finite."""
+    return torch.cat([x_t.amin(1), x_t.amax(1), _sum_squares(v_t, 0).amax()[None]])
+
+
+def count_outside(x: Tensor, lower: Tensor, upper: Tensor) -> Tensor:
+    """Number (0-d) of coordinates of ``x`` (N, d) below ``lower`` or above ``upper`` (d,)."""
+    pairs = zip(x.unbind(1), lower, upper, strict=True)
+    return sum((c < lo).sum() + (c > hi).sum() for c, lo, hi in pairs)
 
 
 def tait_pressure(
@@ -389,6 +412,13 @@ class WCSPHSolver:
         self._entry_cache: tuple[NeighborList, Tensor, Tensor] | None = None
         self._mirror_boundary = 1.0 if cfg.boundary_pressure == "mirror" else 0.0
         self._last_rho = torch.zeros(0, device=self.device, dtype=dtype)
+        # positions -> (version, x transposed, x with the static sources appended)
+        self._position_cache: tuple[Tensor, int, Tensor, Tensor] | None = None
+        # velocities the guard measured last -> (version, their largest speed)
+        self._speed_cache: tuple[Tensor, int, float] | None = None
+        # the guard's wall limits as floats (it compares per-axis extremes against them)
+        self._guard_limits = tuple(b.tolist() for b in self._wall_bounds(self.spacing))
+        self._velocity_cache: tuple[Tensor, int, Tensor] | None = None  # velocities -> columns
 
     # ----------------------------------------------------------------- public helpers
 
@@ -436,6 +466,9 @@ class WCSPHSolver:
         self._density_cache = None
         self._geometry_cache = None
         self._entry_cache = None
+        self._position_cache = None
+        self._speed_cache = None
+        self._velocity_cache = None
 
     def build_neighbors(self, positions: Tensor) -> NeighborList:
         """A fresh fluid+boundary Verlet list for ``positions`` (radius h, the solver's skin)."""
@@ -524,12 +557,7 @@ class WCSPHSolver:
         cfg = self.config
         rho = self._state_densities(state)
         accel = self._acceleration(state, rho, external_acceleration)
-        speed0 = torch.linalg.vector_norm(state.velocities, dim=-1)
-        amag = torch.linalg.vector_norm(accel, dim=-1)
-        if state.n > 0:
-            vmax0, amax0 = torch.stack([speed0.max(), amag.max()]).tolist()
-        else:
-            vmax0, amax0 = 0.0, 0.0
+        vmax0, amax0 = self._max_speed_and_acceleration(state.velocities, accel)
         bound = self.stable_dt(vmax0, amax0) if math.isfinite(vmax0 + amax0) else 0.0
         dt_min_hit = False
         if dt is None:
@@ -678,15 +706,35 @@ class WCSPHSolver:
         self._entry_cache = (nl, nbrs, masses)
         return nbrs, masses
 
+    def _position_tables(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """``x`` transposed (d, N) and the source positions (fluid then static, (N + Ns, d)) that
+        the compiled passes read; built once per positions tensor (the guard's density pass and
+        the next step's force pass share them)."""
+        cache = self._position_cache
+        if cache is not None and cache[0] is x and cache[1] == x._version:
+            return cache[2], cache[3]
+        tables = (columns(x), torch.cat([x, self._static_sources()["x"]]))
+        self._position_cache = (x, x._version, *tables)
+        return tables
+
+    def _velocity_columns(self, v: Tensor) -> Tensor:
+        """:func:`columns` of ``v``, built once per velocities tensor (guard, then force pass)."""
+        cache = self._velocity_cache
+        if cache is not None and cache[0] is v and cache[1] == v._version:
+            return cache[2]
+        v_t = columns(v)
+        self._velocity_cache = (v, v._version, v_t)
+        return v_t
+
     def _density(self, x: Tensor) -> tuple[Tensor, Tensor]:
         nl = self.neighbor_list(x)
-        static = self._static_sources()
         nbrs, masses = self._entries(nl)
         keep = nbrs.numel() <= _KEEP_GEOMETRY_ENTRIES
         fn = maybe_compile(density_pass, self.compile)
+        x_t, x_all = self._position_tables(x)
         rho, count, geometry = fn(
-            x.t().contiguous(),
-            torch.cat([x, static["x"]]),
+            x_t,
+            x_all,
             nbrs,
             masses,
             self._period,
@@ -731,7 +779,7 @@ class WCSPHSolver:
         nbrs, masses = self._entries(nl)
         fn = maybe_compile(acceleration_pass, self.compile)
         accel = fn(
-            v.t().contiguous(),
+            self._velocity_columns(v),
             rho,
             p_over_rho2,
             torch.cat([fluid, boundary]),
@@ -745,8 +793,7 @@ class WCSPHSolver:
             cfg.viscosity,
             cfg.boundary_viscosity,
             self._mirror_boundary,
-            x.t().contiguous(),
-            torch.cat([x, static["x"]]),
+            *self._position_tables(x),
             self._period,
             self._inv_period,
             self._use_period,
@@ -768,17 +815,22 @@ class WCSPHSolver:
 
         Walls are the floor and the side walls of non-periodic axes (and the lid if closed);
         ``tolerance`` defaults to one particle spacing (the divergence guard's threshold). Use
-        ``tolerance=0`` to count every wall crossing.
+        ``tolerance=0`` to count every wall crossing. A particle beyond two faces counts twice.
         """
         tol = self.spacing if tolerance is None else float(tolerance)
-        out = torch.zeros((), dtype=torch.long, device=positions.device)
+        return count_outside(positions, *self._wall_bounds(tol))
+
+    def _wall_bounds(self, tolerance: float) -> tuple[Tensor, Tensor]:
+        """Per-axis (d,) lower and upper limits of the particle centres: the wall faces moved out
+        by ``tolerance``, infinite where there is no wall (periodic axes, an open top)."""
+        lower, upper = [], []
         for k in range(self.dim):
-            if self.box.periodic[k]:
-                continue
-            out = out + (positions[:, k] < self.lo[k] - tol).sum()
-            if k < self.dim - 1 or self.closed_top:
-                out = out + (positions[:, k] > self.hi[k] + tol).sum()
-        return out
+            walled = not self.box.periodic[k]
+            lower.append(self.lo[k] - tolerance if walled else -math.inf)
+            top_open = k == self.dim - 1 and not self.closed_top
+            upper.append(self.hi[k] + tolerance if walled and not top_open else math.inf)
+        as_tensor = functools.partial(torch.tensor, device=self.device, dtype=self.dtype)
+        return as_tensor(lower), as_tensor(upper)
 
     def wall_penetration(self, positions: Tensor) -> Tensor:
         """Largest distance (0-d tensor, >= 0) a particle centre lies beyond a wall face."""
@@ -845,17 +897,32 @@ class WCSPHSolver:
         ghost = torch.zeros(1, device=x.device, dtype=x.dtype)
         return torch.cat([p_b / (rho_b * rho_b), ghost])
 
+    def _max_speed_and_acceleration(self, v: Tensor, accel: Tensor) -> tuple[float, float]:
+        """Largest speed and acceleration of a state, for the step bound. The speed of a state the
+        guard has just passed is known already (one pass and one device sync fewer per step)."""
+        if v.shape[0] == 0:
+            return 0.0, 0.0
+        amax2 = _sum_squares(accel, 1).amax()
+        cache = self._speed_cache
+        if cache is not None and cache[0] is v and cache[1] == v._version:
+            return cache[2], math.sqrt(float(amax2))
+        vmax2, amax2 = torch.stack([_sum_squares(v, 1).amax(), amax2]).tolist()
+        return math.sqrt(vmax2), math.sqrt(amax2)
+
     def _check_step(self, x: Tensor, v: Tensor) -> tuple[str, float, float, float]:
         """Guard of a candidate state: "" when it passes, else what failed; plus its figures."""
         cfg = self.config
         if x.shape[0] == 0:
             self._last_rho = torch.zeros(0, device=x.device, dtype=x.dtype)
             return "", 0.0, 0.0, 0.0
-        speed = torch.linalg.vector_norm(v, dim=-1)
-        finite = torch.isfinite(x).all() & torch.isfinite(v).all()
-        ok_finite, vmax = torch.stack([finite.to(speed.dtype), speed.max()]).tolist()
-        if not ok_finite or not math.isfinite(vmax):
+        x_t, _ = self._position_tables(x)  # the density pass below reads the same tables
+        v_t = self._velocity_columns(v)  # and the next step's force pass these
+        figures = guard_figures(x_t, v_t).tolist()
+        d = self.dim
+        lowest, highest, vmax = figures[:d], figures[d : 2 * d], math.sqrt(max(figures[-1], 0.0))
+        if not all(math.isfinite(f) for f in figures):
             return "non-finite positions or velocities (NaN/inf)", math.nan, math.nan, math.nan
+        self._speed_cache = (v, v._version, vmax)
         if vmax > cfg.max_speed:
             return (
                 f"max speed {vmax:.4g} m/s exceeds sph.max_speed = {cfg.max_speed:g} m/s",
@@ -863,10 +930,13 @@ class WCSPHSolver:
                 math.nan,
                 math.nan,
             )
-        escaped = int(self.escaped(x))
-        if escaped:
+        lower, upper = self._guard_limits
+        beyond = [a < lo or b > hi for a, b, lo, hi in zip(lowest, highest, lower, upper,
+                                                            strict=True)]
+        if any(beyond):
             return (
-                f"{escaped} particles crossed a wall (more than one spacing beyond its face)",
+                f"{int(self.escaped(x))} particles crossed a wall (more than one spacing beyond "
+                "its face)",
                 vmax,
                 math.nan,
                 math.nan,
