@@ -15,6 +15,7 @@ def test_bench_quick_structure():
     rows = out["particle_steps_per_s"]
     assert [r["particles"] for r in rows] == [512, 2048]
     assert all(r["particle_steps_per_s"] > 0 for r in rows)
+    assert all(r["particle_steps_per_s_median_step"] > 0 for r in rows)
     assert out["scaling_exponent"] is not None
     assert out["brute_force"]["cell_list_over_brute_force"] > 0
     assert all(r["rebuild_ms"] > 0 and r["mean_neighbors_within_h"] > 20 for r in out["results"])

@@ -6,7 +6,8 @@ and execution mode (``compiled`` = ``sph.compile``, ``eager``) it measures:
 
 * ``particle_steps_per_s``: fluid particles x steps / wall time over the timed steps (adaptive dt,
   neighbor rebuilds included as they happen), after warm-up steps (compilation, first build);
-* ``step_ms_median``: median wall time of one step;
+* ``step_ms_median``: median wall time of one step, and ``particle_steps_per_s_median_step``, the
+  throughput it stands for (robust to the odd slow step of a shared machine);
 * ``rebuild_ms``: median time to build the fluid + boundary Verlet list from scratch;
 * the scaling exponent ``b`` of ``step time ~ N^b`` across the sizes (1 = linear);
 * in the same run, an O(N^2) brute-force neighbor search driving the same solver at small N, and
@@ -100,6 +101,7 @@ def _run(solver: WCSPHSolver, state: Any, warmup: int, steps: int, device: torch
         "steps": steps,
         "particle_steps_per_s": state.n * steps / total,
         "step_ms_median": 1e3 * statistics.median(times),
+        "particle_steps_per_s_median_step": state.n / statistics.median(times),
         "step_ms_min": 1e3 * min(times),
         "rebuilds_during_timing": rebuilds,
         "mean_neighbors_within_h": stats.mean_neighbors,
@@ -137,7 +139,7 @@ def bench_sph(quick: bool, device: torch.device) -> dict[str, Any]:
     start = time.perf_counter()
     shapes = [(8, 8, 8), (16, 16, 8)] if quick else [(32, 32, 16), (64, 32, 32), (64, 64, 64)]
     modes = ["eager"] if quick or not compile_available() else ["compiled", "eager"]
-    warmup, steps = (2, 4) if quick else (4, 12)
+    warmup, steps = (2, 4) if quick else (4, 20)
     threads_default = torch.get_num_threads()
     thread_counts = [1] if quick or device.type != "cpu" else sorted({1, threads_default})
     load_before = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
@@ -182,6 +184,7 @@ def bench_sph(quick: bool, device: torch.device) -> dict[str, Any]:
             {
                 "particles": r["particles"],
                 "particle_steps_per_s": r["particle_steps_per_s"],
+                "particle_steps_per_s_median_step": r["particle_steps_per_s_median_step"],
                 "mode": r["mode"],
                 "threads": r["threads"],
             }
@@ -203,6 +206,9 @@ def bench_sph(quick: bool, device: torch.device) -> dict[str, Any]:
         "scaling_exponents": exponents,
         "rebuild_ms_64k": at_64k[0]["rebuild_ms"] if at_64k else None,
         "particle_steps_per_s_64k": at_64k[0]["particle_steps_per_s"] if at_64k else None,
+        "particle_steps_per_s_64k_median_step": (
+            at_64k[0]["particle_steps_per_s_median_step"] if at_64k else None
+        ),
         "goal_particle_steps_per_s_64k": 1.5e6,
         "goal_rebuild_ms_64k": 50.0,
         "brute_force": {
