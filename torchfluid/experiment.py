@@ -60,7 +60,7 @@ from torchfluid.guidance.sizing import choose_size
 from torchfluid.guidance.targets import TargetParticles
 from torchfluid.heightfield.light import Light
 from torchfluid.heightfield.run import input_chunks, side_by_side
-from torchfluid.heightfield.stage import build_stage
+from torchfluid.heightfield.stage import build_stage, stage_warnings
 from torchfluid.heightfield.two_scale import TwoScale
 from torchfluid.io.ply import write_ply
 from torchfluid.io.video import write_video
@@ -470,6 +470,7 @@ def summarize(
         "rollbacks": int(sum(r["rollbacks"] for r in log.rows)),
         "held_frames": int(sum(1 for r in log.rows if r.get("frame_problem"))),
         "sizing": rec.sizing,
+        "warnings": rec.warnings,
     }
 
 
@@ -935,6 +936,9 @@ def reconstruct(
         cfg, tuple(info["frame_size"]), float(info["pixel_size"]), fps, device, block=block
     )
     rec.sizing = sizing
+    rec.warnings = stage_warnings(cfg)
+    for warning in rec.warnings:
+        tqdm.write(f"torchfluid: warning: {warning}")
     start = _start(cfg, rec, truth, checkpoint)
     run = ReconstructionRun(cfg, rec, run_dir, truth, fps, start)
     status = "failed"

@@ -188,6 +188,7 @@ class Reconstructor:
         self.columns = target_grid(self.extent_x, self.extent_y, b.spacing, device=device)
         self.target_offset = 0.0  # set from the settled fluid by initial_state()
         self.sizing = "fixed sizes"  # how the block was sized (auto sizing says why)
+        self.warnings: list[str] = []  # what makes this run's input unreliable (in the summary)
 
     # ------------------------------------------------------------------ stages
 

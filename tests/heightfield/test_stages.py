@@ -13,6 +13,7 @@ from torchfluid.heightfield import (
     build_stage,
     fit_heights,
     register_stage,
+    stage_warnings,
     to_reflectance,
 )
 from torchfluid.scenes import build_scene
@@ -103,3 +104,12 @@ def test_stages_on_cuda(name):
     gpu = build_stage(cfg, "cuda")(frames.cuda())
     assert gpu.device.type == "cuda"
     assert fit_heights(gpu.cpu(), cpu).corr.min() > 0.99
+
+
+@pytest.mark.parametrize("stage", ["tsai_shah", "pentland", "lambert_fit"])
+def test_a_near_overhead_light_is_warned_about_for_every_lambertian_stage(stage):
+    overhead = load_config(None, [f"heightfield.stage={stage}", "light.slant_deg=2.5"])
+    (warning,) = stage_warnings(overhead)
+    assert "light.slant_deg = 2.5" in warning and stage in warning and "overhead" in warning
+    assert stage_warnings(load_config(None, [f"heightfield.stage={stage}",
+                                             "light.slant_deg=3.0"])) == []

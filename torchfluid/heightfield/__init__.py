@@ -36,6 +36,7 @@ from torchfluid.heightfield.stage import (
     build_stage,
     input_pixel_size,
     register_stage,
+    stage_warnings,
     to_reflectance,
 )
 from torchfluid.heightfield.tsai_shah import TsaiShah, tsai_shah, tsai_shah_step
@@ -65,6 +66,7 @@ __all__ = [
     "register_arch",
     "register_stage",
     "save_learned_checkpoint",
+    "stage_warnings",
     "to_reflectance",
     "tsai_shah",
     "tsai_shah_step",

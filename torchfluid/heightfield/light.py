@@ -29,6 +29,10 @@ from dataclasses import dataclass
 
 #: Ps = Qs used by the original Tsai-Shah code when the light is exactly overhead.
 OVERHEAD_FALLBACK = 0.01
+#: Below this sin(slant) (about 2.9 deg) the light counts as overhead: the image's linear term in
+#: the slopes, which the Lambertian stages invert, is then smaller than its quadratic term for
+#: slopes above 0.1 (docs/BENCHMARKS.md, "Failure cases").
+NEAR_OVERHEAD_SIN = 0.05
 
 
 @dataclass(frozen=True)

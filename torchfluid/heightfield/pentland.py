@@ -34,7 +34,7 @@ import torch
 import torch.nn.functional as F
 
 from torchfluid.config import Config
-from torchfluid.heightfield.light import Light
+from torchfluid.heightfield.light import NEAR_OVERHEAD_SIN, Light
 from torchfluid.heightfield.stage import (
     ShadingStage,
     check_frames,
@@ -45,7 +45,7 @@ from torchfluid.heightfield.stage import (
 #: Largest mean slope (rise over run) the plane estimate may return.
 MAX_PLANE_SLOPE = 0.5
 #: Below this sin(slant) (about 3 deg) the plane is not estimated.
-MIN_PLANE_SLANT_SIN = 0.05
+MIN_PLANE_SLANT_SIN = NEAR_OVERHEAD_SIN
 
 
 def pentland_sfs(

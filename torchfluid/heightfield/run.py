@@ -29,7 +29,7 @@ from tqdm import tqdm
 from torchfluid.config import Config, dump_yaml
 from torchfluid.errors import ConfigError
 from torchfluid.heightfield.evaluate import fit_heights
-from torchfluid.heightfield.stage import build_stage, input_pixel_size
+from torchfluid.heightfield.stage import build_stage, input_pixel_size, stage_warnings
 from torchfluid.heightfield.two_scale import TwoScale
 from torchfluid.runtime import make_run_dir, resolve_device, seed_everything, write_json, write_text
 
@@ -123,6 +123,9 @@ def run_heights(cfg: Config, out: str | Path | None = None) -> Path:
     seed_everything(cfg.seed)
     device = resolve_device(cfg.device)
     stage = build_stage(cfg, device)
+    warnings = stage_warnings(cfg)
+    for warning in warnings:
+        tqdm.write(f"torchfluid: warning: {warning}")
     split = TwoScale.from_config(cfg.two_scale)
     chunks, info = input_chunks(cfg, device)
     run_dir = make_run_dir(cfg.name, out)
@@ -189,6 +192,7 @@ def run_heights(cfg: Config, out: str | Path | None = None) -> Path:
         "seconds_per_frame": seconds / max(frame, 1),
         "height_rmse_mean": float(np.mean(rmse)) if rmse else None,
         "height_corr_mean": float(np.mean(corr)) if corr else None,
+        "warnings": warnings,
     }
     write_json(run_dir / "metrics.json", {"summary": summary, "frames": frames_meta})
     hparams = {

@@ -11,7 +11,7 @@ from torch import nn
 
 from torchfluid.config import CHOICES, Config
 from torchfluid.errors import ConfigError
-from torchfluid.heightfield.light import Light
+from torchfluid.heightfield.light import NEAR_OVERHEAD_SIN, Light
 
 StageBuilder = Callable[[Config], "HeightFieldStage"]
 
@@ -52,6 +52,35 @@ def build_stage(cfg: Config, device: torch.device | str = "cpu") -> HeightFieldS
             f"{', '.join(sorted(STAGES))}"
         )
     return STAGES[name](cfg).to(device).eval()
+
+
+def stage_warnings(cfg: Config) -> list[str]:
+    """What makes ``cfg``'s height-field stage unreliable before any frame is seen (empty if
+    nothing): a near-overhead light for a Lambertian (classical) stage.
+
+    Under such a light brightness reads as ``|grad z|^2`` rather than slope. The stages then
+    return heights of the wrong shape, and the guided fluid follows them: at the paper's light
+    (slant 0.81 deg) the fluid surface ends 1.1-3.4x the waves' standard deviation from the
+    truth, against 0.5 at an oblique light.
+
+    >>> from torchfluid.config import load_config
+    >>> stage_warnings(load_config(None, ["light.slant_deg=45"]))
+    []
+    >>> stage_warnings(load_config(None, ["light.slant_deg=0.81"]))[0][:47]
+    'light.slant_deg = 0.81: the light is within 2.9'
+    """
+    if cfg.heightfield.stage not in CLASSICAL_STAGES:
+        return []
+    slant = math.radians(cfg.light.slant_deg)
+    if math.sin(slant) >= NEAR_OVERHEAD_SIN:
+        return []
+    limit = math.degrees(math.asin(NEAR_OVERHEAD_SIN))
+    return [
+        f"light.slant_deg = {cfg.light.slant_deg:g}: the light is within {limit:.1f} deg of "
+        "overhead, where the shading carries almost no slope signal; heightfield.stage "
+        f"{cfg.heightfield.stage} returns unreliable heights there and the fluid follows them "
+        "(docs/BENCHMARKS.md, 'Failure cases'); use a light at least 3 deg oblique"
+    ]
 
 
 def input_pixel_size(cfg: Config) -> float:
