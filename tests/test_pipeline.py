@@ -237,9 +237,45 @@ def test_broken_frames_are_held_and_the_run_stays_finite(tmp_path):
     problems = [r["frame_problem"] for r in metrics["frames"]]
     assert problems == [None, "all black", None, "saturated", None, "repeated frame (dropped)"]
     assert metrics["summary"]["held_frames"] == 3
+    assert metrics["summary"]["overbright_frames"] == 0  # a saturated frame is held, not "bright"
     for row in metrics["frames"]:
         for key in ("surface_rmse", "surface_to_target_rmse", "max_speed"):
             assert math.isfinite(row[key]), (key, row)
+
+
+def test_specular_highlights_are_clipped_counted_and_warned(tmp_path, capsys):
+    """Pixels brighter than any Lambertian surface: reported per frame and in the summary."""
+    from torchfluid.experiment import reconstruct
+    from torchfluid.runtime import read_json
+
+    cfg = load_config("configs/gentle_waves.yaml", [
+        "scene.frames=3", "scene.resolution=32", "fluid.spacing=0.1", "fluid.depth=0.2",
+        "guidance.settle_time=0.05", "output.render_video=false", "output.image_every=0",
+        "output.points_every=0", "scene.shading.specular=0.5", "scene.shading.shininess=20",
+    ])
+    metrics = read_json(reconstruct(cfg, tmp_path / "run", progress=False) / "metrics.json")
+    shares = [r["overbright_fraction"] for r in metrics["frames"]]
+    assert all(share > 0.05 for share in shares)  # about a quarter of the pixels
+    summary = metrics["summary"]
+    assert summary["overbright_frames"] == 3
+    assert any("brighter than a Lambertian surface" in w for w in summary["warnings"])
+    assert capsys.readouterr().out.count("brighter than a Lambertian surface") == 1  # once
+    for row in metrics["frames"]:
+        assert math.isfinite(row["surface_rmse"])
+
+
+def test_a_lambertian_scene_has_no_overbright_pixels_and_no_warning(tmp_path):
+    from torchfluid.experiment import reconstruct
+    from torchfluid.runtime import read_json
+
+    cfg = load_config("configs/gentle_waves.yaml", [
+        "scene.frames=2", "scene.resolution=32", "fluid.spacing=0.1", "fluid.depth=0.2",
+        "guidance.settle_time=0.05", "output.render_video=false", "output.image_every=0",
+        "output.points_every=0",
+    ])
+    metrics = read_json(reconstruct(cfg, tmp_path / "run", progress=False) / "metrics.json")
+    assert [r["overbright_fraction"] for r in metrics["frames"]] == [0.0, 0.0]
+    assert metrics["summary"]["overbright_frames"] == 0 and metrics["summary"]["warnings"] == []
 
 
 def test_auto_sizing_is_logged_in_the_summary(tmp_path):

@@ -60,7 +60,12 @@ from torchfluid.guidance.sizing import choose_size
 from torchfluid.guidance.targets import TargetParticles
 from torchfluid.heightfield.light import Light
 from torchfluid.heightfield.run import input_chunks, side_by_side
-from torchfluid.heightfield.stage import build_stage, stage_warnings
+from torchfluid.heightfield.stage import (
+    OVERBRIGHT_REFLECTANCE,
+    OVERBRIGHT_WARN_FRACTION,
+    build_stage,
+    stage_warnings,
+)
 from torchfluid.heightfield.two_scale import TwoScale
 from torchfluid.io.ply import write_ply
 from torchfluid.io.video import write_video
@@ -469,9 +474,29 @@ def summarize(
         "heightfield_stage": cfg.heightfield.stage,
         "rollbacks": int(sum(r["rollbacks"] for r in log.rows)),
         "held_frames": int(sum(1 for r in log.rows if r.get("frame_problem"))),
+        "overbright_frames": int(sum(1 for r in log.rows if _overbright(r))),
         "sizing": rec.sizing,
-        "warnings": rec.warnings,
+        "warnings": rec.warnings + ([overbright_warning(log.rows)] if any(
+            _overbright(r) for r in log.rows) else []),
     }
+
+
+def _overbright(row: dict[str, Any]) -> bool:
+    """Whether a used frame (not one held for a frame problem) had many over-bright pixels."""
+    share = row.get("overbright_fraction")
+    return share is not None and share > OVERBRIGHT_WARN_FRACTION and not row.get("frame_problem")
+
+
+def overbright_warning(rows: list[dict[str, Any]]) -> str:
+    """The warning for frames with over-bright pixels (``overbright_fraction`` in ``rows``)."""
+    bad = [r["overbright_fraction"] for r in rows if _overbright(r)]
+    return (
+        f"{len(bad)} of {len(rows)} frames have more than {100 * OVERBRIGHT_WARN_FRACTION:g} % of "
+        f"their pixels (up to {100 * max(bad):.1f} %) brighter than a Lambertian surface can be "
+        f"(reflectance > {OVERBRIGHT_REFLECTANCE:g}): specular highlights, or scene.shading."
+        "albedo/ambient not the camera's; their reflectance is clipped to 1 and the heights there "
+        "are unreliable"
+    )
 
 
 def _hparams(cfg: Config, rec: Reconstructor) -> dict[str, Any]:
@@ -722,6 +747,16 @@ class ReconstructionRun:
         row.update(image_metrics(None if view is None else view.comparison))
         row["seconds"] = hf_seconds + sim_seconds
         row["frame_problem"] = problem
+        row["overbright_fraction"] = (
+            None if fields.overbright is None else float(fields.overbright[k])
+        )
+        if _overbright(row) and not any(_overbright(r) for r in p.log.rows):
+            tqdm.write(
+                f"torchfluid: warning: frame {index}: {100 * row['overbright_fraction']:.1f} % of "
+                f"the pixels are brighter than a Lambertian surface can be (reflectance > "
+                f"{OVERBRIGHT_REFLECTANCE:g}), clipped to 1; later frames are counted in "
+                "summary.overbright_frames"
+            )
         if problem is not None:
             row["heightfield_rmse"] = None  # the height field was discarded, not used
         # After a held frame the next one gets V_g = 0 rather than a rate across the gap.

@@ -73,6 +73,8 @@ class HeightFields:
     heights: Tensor
     low: Tensor
     high: Tensor
+    #: (T,) share of over-bright pixels per frame (the stage's image model), or None
+    overbright: Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -222,9 +224,10 @@ class Reconstructor:
     @torch.no_grad()
     def height_fields(self, frames: Tensor) -> HeightFields:
         """The height-field stage and the two-scale split of a chunk of frames."""
-        heights = self.stage(frames.to(self.device))
+        frames = frames.to(self.device)
+        heights = self.stage(frames)
         parts = self.split(heights)
-        return HeightFields(heights, parts.low, parts.high)
+        return HeightFields(heights, parts.low, parts.high, self.stage.overbright_fraction(frames))
 
     def targets(self, low: Tensor, low_previous: Tensor | None) -> TargetParticles:
         """Targets of a frame from its (1, H, W) low field (and the previous frame's)."""

@@ -113,3 +113,19 @@ def test_a_near_overhead_light_is_warned_about_for_every_lambertian_stage(stage)
     assert "light.slant_deg = 2.5" in warning and stage in warning and "overhead" in warning
     assert stage_warnings(load_config(None, [f"heightfield.stage={stage}",
                                              "light.slant_deg=3.0"])) == []
+
+
+def test_shading_reflectance_is_clipped_at_one_and_the_excess_reported():
+    from torchfluid.heightfield.stage import ShadingStage
+
+    class Flat(ShadingStage):
+        def estimate(self, frames):
+            return torch.zeros_like(frames)
+
+    frames = torch.full((2, 1, 4, 4), 0.5)
+    frames[0, 0, 0, :2] = 0.95  # (0.95 - 0.1) / 0.8 > 1: brighter than Lambertian
+    stage = Flat(Light(0.0, 45.0), 0.01, brightness="shading", albedo=0.8, ambient=0.1)
+    assert float(stage.reflectance(frames).max()) == 1.0
+    assert stage.overbright_fraction(frames).tolist() == [2 / 16, 0.0]
+    mean_mode = Flat(Light(0.0, 45.0), 0.01, brightness="mean")
+    assert mean_mode.overbright_fraction(frames) is None

@@ -21,6 +21,11 @@ STAGES: dict[str, StageBuilder] = {}
 CLASSICAL_STAGES: list[str] = []
 
 BRIGHTNESS_MODES = ("shading", "mean", "raw")
+#: Reflectance above which a pixel is brighter than a Lambertian surface can be
+#: (``R = n . l <= 1``), with 2 % for sensor noise.
+OVERBRIGHT_REFLECTANCE = 1.02
+#: A frame with more than this share of such pixels is reported (``summary.warnings``).
+OVERBRIGHT_WARN_FRACTION = 0.01
 
 
 def register_stage(name: str, classical: bool = True) -> Callable[[StageBuilder], StageBuilder]:
@@ -176,6 +181,11 @@ class HeightFieldStage(nn.Module, ABC):
         z = self.estimate(frames) * (self.pixel_size * self.height_scale)
         return z - z.mean(dim=(-2, -1), keepdim=True)
 
+    def overbright_fraction(self, frames: torch.Tensor) -> torch.Tensor | None:
+        """(T,) share of each frame's pixels brighter than the stage's image model allows, or
+        None when the stage has no such model (see :class:`ShadingStage`)."""
+        return None
+
     def extra_repr(self) -> str:
         return f"pixel_size={self.pixel_size:g}, height_scale={self.height_scale:g}"
 
@@ -209,8 +219,24 @@ class ShadingStage(HeightFieldStage):
         self.ambient = float(ambient)
 
     def reflectance(self, frames: torch.Tensor) -> torch.Tensor:
-        """The reflectance ``R = n . l`` the stage inverts, from (T, 1, H, W) frames."""
-        return to_reflectance(frames, self.brightness, self.light, self.albedo, self.ambient)
+        """The reflectance ``R = n . l`` the stage inverts, from (T, 1, H, W) frames.
+
+        With the camera model known (``shading``), ``R`` is clipped at 1: no Lambertian surface is
+        brighter than one facing the light, and a specular highlight read as slope would be
+        inverted into a spike (clipping lowers the height error of the specular failure case from
+        87 to 63 mm, docs/BENCHMARKS.md). :meth:`overbright_fraction` reports what was clipped.
+        """
+        r = to_reflectance(frames, self.brightness, self.light, self.albedo, self.ambient)
+        return r.clamp(max=1.0) if self.brightness == "shading" else r
+
+    def overbright_fraction(self, frames: torch.Tensor) -> torch.Tensor | None:
+        """(T,) share of each frame's pixels whose reflectance exceeds ``OVERBRIGHT_REFLECTANCE``
+        (specular highlights, or a camera model that is not the camera's); ``shading`` only, the
+        other modes have no absolute scale."""
+        if self.brightness != "shading":
+            return None
+        r = to_reflectance(frames, self.brightness, self.light, self.albedo, self.ambient)
+        return (r > OVERBRIGHT_REFLECTANCE).float().mean(dim=(1, 2, 3))
 
     def extra_repr(self) -> str:
         return f"{self.light}, brightness={self.brightness}, " + super().extra_repr()
