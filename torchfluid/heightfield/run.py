@@ -29,7 +29,12 @@ from tqdm import tqdm
 from torchfluid.config import Config, dump_yaml
 from torchfluid.errors import ConfigError
 from torchfluid.heightfield.evaluate import fit_heights
-from torchfluid.heightfield.stage import build_stage, input_pixel_size, stage_warnings
+from torchfluid.heightfield.stage import (
+    OVERBRIGHT_WARN_FRACTION,
+    build_stage,
+    input_pixel_size,
+    stage_warnings,
+)
 from torchfluid.heightfield.two_scale import TwoScale
 from torchfluid.runtime import make_run_dir, resolve_device, seed_everything, write_json, write_text
 
@@ -145,6 +150,7 @@ def run_heights(cfg: Config, out: str | Path | None = None) -> Path:
             with torch.no_grad():
                 heights = stage(frames)
                 parts = split(heights)
+                overbright = stage.overbright_fraction(frames)
             if device.type == "cuda":
                 torch.cuda.synchronize(device)
             dt = time.perf_counter() - t0
@@ -159,7 +165,8 @@ def run_heights(cfg: Config, out: str | Path | None = None) -> Path:
                 fit = fit_heights(heights, truth)
             for k in range(n):
                 step = frame + k
-                row = {"frame": step, "height_rmse": None, "height_corr": None}
+                row = {"frame": step, "height_rmse": None, "height_corr": None,
+                       "overbright_fraction": None if overbright is None else float(overbright[k])}
                 if fit is not None:
                     row["height_rmse"] = float(fit.rmse[k])
                     row["height_corr"] = float(fit.corr[k])
@@ -192,6 +199,10 @@ def run_heights(cfg: Config, out: str | Path | None = None) -> Path:
         "seconds_per_frame": seconds / max(frame, 1),
         "height_rmse_mean": float(np.mean(rmse)) if rmse else None,
         "height_corr_mean": float(np.mean(corr)) if corr else None,
+        "overbright_frames": sum(
+            1 for r in frames_meta
+            if (r["overbright_fraction"] or 0.0) > OVERBRIGHT_WARN_FRACTION
+        ),
         "warnings": warnings,
     }
     write_json(run_dir / "metrics.json", {"summary": summary, "frames": frames_meta})
