@@ -100,7 +100,7 @@ RENDER_FRAMES_DIR = "render_frames"
 METRIC_KEYS = (
     "surface_to_target_rmse", "surface_rmse", "heightfield_rmse", "depth_rmse",
     "depth_rmse_static", "target_alpha_mean", "target_coverage_mean",
-    "psnr_low", "psnr_detail", "ssim_low", "ssim_detail",
+    "psnr_low", "psnr_detail", "ssim_low", "ssim_detail", "overbright_fraction",
 )
 SIM_KEYS = ("dt", "max_speed", "density_error", "mean_neighbors", "rollbacks", "neighbor_rebuilds")
 IMAGE_KEYS = ("psnr_low", "psnr_detail", "ssim_low", "ssim_detail")
