@@ -64,6 +64,7 @@ from torchfluid.heightfield.stage import (
     OVERBRIGHT_REFLECTANCE,
     OVERBRIGHT_WARN_FRACTION,
     build_stage,
+    is_overbright,
     stage_warnings,
 )
 from torchfluid.heightfield.two_scale import TwoScale
@@ -483,8 +484,7 @@ def summarize(
 
 def _overbright(row: dict[str, Any]) -> bool:
     """Whether a used frame (not one held for a frame problem) had many over-bright pixels."""
-    share = row.get("overbright_fraction")
-    return share is not None and share > OVERBRIGHT_WARN_FRACTION and not row.get("frame_problem")
+    return is_overbright(row.get("overbright_fraction")) and not row.get("frame_problem")
 
 
 def overbright_warning(rows: list[dict[str, Any]]) -> str:

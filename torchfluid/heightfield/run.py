@@ -30,9 +30,9 @@ from torchfluid.config import Config, dump_yaml
 from torchfluid.errors import ConfigError
 from torchfluid.heightfield.evaluate import fit_heights
 from torchfluid.heightfield.stage import (
-    OVERBRIGHT_WARN_FRACTION,
     build_stage,
     input_pixel_size,
+    is_overbright,
     stage_warnings,
 )
 from torchfluid.heightfield.two_scale import TwoScale
@@ -199,10 +199,7 @@ def run_heights(cfg: Config, out: str | Path | None = None) -> Path:
         "seconds_per_frame": seconds / max(frame, 1),
         "height_rmse_mean": float(np.mean(rmse)) if rmse else None,
         "height_corr_mean": float(np.mean(corr)) if corr else None,
-        "overbright_frames": sum(
-            1 for r in frames_meta
-            if (r["overbright_fraction"] or 0.0) > OVERBRIGHT_WARN_FRACTION
-        ),
+        "overbright_frames": sum(1 for r in frames_meta if is_overbright(r["overbright_fraction"])),
         "warnings": warnings,
     }
     write_json(run_dir / "metrics.json", {"summary": summary, "frames": frames_meta})

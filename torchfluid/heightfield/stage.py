@@ -28,6 +28,11 @@ OVERBRIGHT_REFLECTANCE = 1.02
 OVERBRIGHT_WARN_FRACTION = 0.01
 
 
+def is_overbright(share: float | None) -> bool:
+    """Whether a frame's share of over-bright pixels (or None: not measured) is reported."""
+    return share is not None and share > OVERBRIGHT_WARN_FRACTION
+
+
 def register_stage(name: str, classical: bool = True) -> Callable[[StageBuilder], StageBuilder]:
     """Register a builder ``fn(cfg) -> HeightFieldStage`` as ``heightfield.stage = name``."""
 

@@ -43,6 +43,7 @@ import functools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -123,6 +124,25 @@ def guard_figures(x_t: Tensor, v_t: Tensor) -> Tensor:
     :func:`columns`), in one tensor of 2 d + 1: the smallest and the largest coordinate per
     axis, then the largest squared speed. NaN or inf anywhere makes some figure non-finite."""
     return torch.cat([x_t.amin(1), x_t.amax(1), _sum_squares(v_t, 0).amax()[None]])
+
+
+class _PerTensor:
+    """A value derived from one tensor, valid while that tensor is unchanged: the same object at
+    the same in-place version (what the solver's per-state caches key on)."""
+
+    def __init__(self) -> None:
+        self._tensor: Tensor | None = None
+        self._version = -1
+        self._value: Any = None
+
+    def get(self, t: Tensor) -> Any:
+        """The value stored for ``t``, or None."""
+        return self._value if self._tensor is t and self._version == t._version else None
+
+    def put(self, t: Tensor, value: Any) -> Any:
+        """Store (and return) ``value`` for ``t``."""
+        self._tensor, self._version, self._value = t, t._version, value
+        return value
 
 
 def count_outside(x: Tensor, lower: Tensor, upper: Tensor) -> Tensor:
@@ -405,20 +425,18 @@ class WCSPHSolver:
         self._period, self._inv_period = period, inv_period
         self._use_period = self.box.any_periodic
         self._neighbors: NeighborList | None = None
-        self._neighbors_checked: tuple[Tensor, int, NeighborList] | None = None
+        self._neighbors_checked = _PerTensor()  # positions -> the list validated for them
         self._sources: dict[str, Tensor] = {}
         self._density_cache: tuple[Tensor, Tensor, Tensor] | None = None  # positions, rho, count
         self._geometry_cache: tuple[Tensor, NeighborList, list[Tensor]] | None = None
         self._entry_cache: tuple[NeighborList, Tensor, Tensor] | None = None
         self._mirror_boundary = 1.0 if cfg.boundary_pressure == "mirror" else 0.0
         self._last_rho = torch.zeros(0, device=self.device, dtype=dtype)
-        # positions -> (version, x transposed, x with the static sources appended)
-        self._position_cache: tuple[Tensor, int, Tensor, Tensor] | None = None
-        # velocities the guard measured last -> (version, their largest speed)
-        self._speed_cache: tuple[Tensor, int, float] | None = None
+        self._position_tables_of = _PerTensor()  # positions -> (columns, with the static sources)
+        self._speed_of = _PerTensor()  # velocities the guard measured -> their largest speed
         # the guard's wall limits as floats (it compares per-axis extremes against them)
         self._guard_limits = tuple(b.tolist() for b in self._wall_bounds(self.spacing))
-        self._velocity_cache: tuple[Tensor, int, Tensor] | None = None  # velocities -> columns
+        self._velocity_columns_of = _PerTensor()  # velocities -> columns
 
     # ----------------------------------------------------------------- public helpers
 
@@ -462,13 +480,13 @@ class WCSPHSolver:
         within h, but in another order and padding, which changes the rounding of the sums.
         """
         self._neighbors = None
-        self._neighbors_checked = None
+        self._neighbors_checked = _PerTensor()
         self._density_cache = None
         self._geometry_cache = None
         self._entry_cache = None
-        self._position_cache = None
-        self._speed_cache = None
-        self._velocity_cache = None
+        self._position_tables_of = _PerTensor()
+        self._speed_of = _PerTensor()
+        self._velocity_columns_of = _PerTensor()
 
     def build_neighbors(self, positions: Tensor) -> NeighborList:
         """A fresh fluid+boundary Verlet list for ``positions`` (radius h, the solver's skin)."""
@@ -484,14 +502,7 @@ class WCSPHSolver:
     def neighbor_list(self, positions: Tensor) -> NeighborList:
         """The cached fluid+boundary Verlet list, rebuilt if ``positions`` moved too far."""
         nl = self._neighbors
-        checked = self._neighbors_checked
-        if (
-            nl is not None
-            and checked is not None
-            and checked[0] is positions
-            and checked[1] == positions._version
-            and checked[2] is nl
-        ):
+        if nl is not None and self._neighbors_checked.get(positions) is nl:
             return nl  # already validated for these very positions (unchanged in place)
         if nl is None or nl.n_query != positions.shape[0]:
             nl = self.build_neighbors(positions)
@@ -500,8 +511,7 @@ class WCSPHSolver:
         if nl.overflowed:  # pragma: no cover - the solver's lists grow instead
             raise RuntimeError("neighbor list overflowed")
         self._neighbors = nl
-        self._neighbors_checked = (positions, positions._version, nl)
-        return nl
+        return self._neighbors_checked.put(positions, nl)
 
     def stable_dt(self, max_speed: float, max_acceleration: float) -> float:
         """The step bound ``min(cfl h' / (c + v_max), force_cfl sqrt(h' / a_max))``.
@@ -679,7 +689,6 @@ class WCSPHSolver:
         mass = torch.cat([self.boundary_masses, torch.zeros(1, device=dev, dtype=dt)])
         ones = torch.ones(nb + 1, device=dev, dtype=dt)
         self._sources = {
-            "density": torch.cat([x_t, mass[None]]).t().contiguous(),
             "x": x_t.t().contiguous(),
             "v_rho": torch.cat([torch.zeros_like(x_t), self.rest_density * ones[None]]).t(),
             "mass": mass,
@@ -710,21 +719,16 @@ class WCSPHSolver:
         """``x`` transposed (d, N) and the source positions (fluid then static, (N + Ns, d)) that
         the compiled passes read; built once per positions tensor (the guard's density pass and
         the next step's force pass share them)."""
-        cache = self._position_cache
-        if cache is not None and cache[0] is x and cache[1] == x._version:
-            return cache[2], cache[3]
-        tables = (columns(x), torch.cat([x, self._static_sources()["x"]]))
-        self._position_cache = (x, x._version, *tables)
+        tables = self._position_tables_of.get(x)
+        if tables is None:
+            tables = (columns(x), torch.cat([x, self._static_sources()["x"]]))
+            self._position_tables_of.put(x, tables)
         return tables
 
     def _velocity_columns(self, v: Tensor) -> Tensor:
         """:func:`columns` of ``v``, built once per velocities tensor (guard, then force pass)."""
-        cache = self._velocity_cache
-        if cache is not None and cache[0] is v and cache[1] == v._version:
-            return cache[2]
-        v_t = columns(v)
-        self._velocity_cache = (v, v._version, v_t)
-        return v_t
+        v_t = self._velocity_columns_of.get(v)
+        return self._velocity_columns_of.put(v, columns(v)) if v_t is None else v_t
 
     def _density(self, x: Tensor) -> tuple[Tensor, Tensor]:
         nl = self.neighbor_list(x)
@@ -903,9 +907,9 @@ class WCSPHSolver:
         if v.shape[0] == 0:
             return 0.0, 0.0
         amax2 = _sum_squares(accel, 1).amax()
-        cache = self._speed_cache
-        if cache is not None and cache[0] is v and cache[1] == v._version:
-            return cache[2], math.sqrt(float(amax2))
+        vmax = self._speed_of.get(v)
+        if vmax is not None:
+            return vmax, math.sqrt(float(amax2))
         vmax2, amax2 = torch.stack([_sum_squares(v, 1).amax(), amax2]).tolist()
         return math.sqrt(vmax2), math.sqrt(amax2)
 
@@ -922,7 +926,7 @@ class WCSPHSolver:
         lowest, highest, vmax = figures[:d], figures[d : 2 * d], math.sqrt(max(figures[-1], 0.0))
         if not all(math.isfinite(f) for f in figures):
             return "non-finite positions or velocities (NaN/inf)", math.nan, math.nan, math.nan
-        self._speed_cache = (v, v._version, vmax)
+        self._speed_of.put(v, vmax)
         if vmax > cfg.max_speed:
             return (
                 f"max speed {vmax:.4g} m/s exceeds sph.max_speed = {cfg.max_speed:g} m/s",
