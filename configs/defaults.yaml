@@ -23,11 +23,10 @@ two_scale:
   kernel_size: 9    # the paper's 9x9 Gaussian
   sigma: 2.0
 fluid:              # the SPH block under the patch: no larger than the scene needs
-  spacing: auto     # finest wavelength of the low-frequency field / points_per_wavelength,
-                    # finer for a fast surface (lag_pixels); torchfluid.guidance.sizing
+  spacing: auto     # finest wavelength of the low-frequency field / points_per_wavelength
+                    # (torchfluid.guidance.sizing)
   depth: auto       # half the longest wavelength (deep-water motion has decayed below)
   points_per_wavelength: 6.5
-  lag_pixels: 3.0
   rest_level: 0.0
 sph:
   periodic: true    # open water: the patch repeats sideways
@@ -39,5 +38,9 @@ guidance:
   target_velocity: potential
   w_a: 0.5          # x 1/h
   w_m: 0.5          # x 1/h
+  # Beyond the paper: every particle, not only the two layers under the targets, relaxes at
+  # 40/s towards the linear potential flow that brings the fluid's surface onto the frame's
+  # targets within the frame (torchfluid.guidance.flow; docs/BENCHMARKS.md). 0: off.
+  w_flow: 40.0      # 1/s
   dt: 0.001         # s, Psi = 40 steps per frame at 25 fps
   settle_time: 0.25  # s: five drag time constants (settle_damping_time 0.05 s)

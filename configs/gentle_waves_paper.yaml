@@ -10,3 +10,4 @@ heightfield:
 guidance:           # the paper's guidance: V_g = dz/dt only, w_m = 0.015/h
   target_velocity: vertical
   w_m: 0.015
+  w_flow: 0.0       # no interior flow guidance

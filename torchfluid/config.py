@@ -192,12 +192,6 @@ class FluidConfig:
     points_per_wavelength: float = param(
         6.5, "spacing: auto puts this many particles on the finest wavelength.", ge=2.0
     )
-    lag_pixels: float = param(
-        3.0,
-        "spacing: auto also keeps the guided fluid's lag behind the moving surface (about "
-        "V_rms * spacing / 0.25 m/s) under this many pixels, refining at most 2x; 0: no cap.",
-        ge=0.0,
-    )
     spacing_bounds: list[float] = param([0.005, 0.1], "[min, max] of spacing: auto, metres.")
     depth_bounds: list[float] = param([0.04, 1.0], "[min, max] of depth: auto, metres.")
 
@@ -271,6 +265,13 @@ class GuidanceConfig:
         "vertical",
         "V_g of the targets: vertical (the paper: dz/dt only) | potential (plus the horizontal "
         "surface velocity linear wave theory pairs with dz/dt, over the fluid's depth).",
+    )
+    w_flow: float = param(
+        0.0,
+        "Interior flow guidance rate, 1/s: every particle relaxes towards the linear potential "
+        "flow that brings the fluid's surface onto the frame's targets in one frame interval "
+        "(torchfluid.guidance.flow; 0: off, the paper).",
+        ge=0.0,
     )
     dt: float = param(0.001, "Time step of the guided phase, s (paper: 0.001).", gt=0.0)
     settle_time: float = param(0.5, "Simulated seconds of unguided settling.", ge=0.0)

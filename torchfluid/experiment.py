@@ -494,8 +494,8 @@ def overbright_warning(rows: list[dict[str, Any]]) -> str:
         f"{len(bad)} of {len(rows)} frames have more than {100 * OVERBRIGHT_WARN_FRACTION:g} % of "
         f"their pixels (up to {100 * max(bad):.1f} %) brighter than a Lambertian surface can be "
         f"(reflectance > {OVERBRIGHT_REFLECTANCE:g}): specular highlights, or scene.shading."
-        "albedo/ambient not the camera's; their reflectance is clipped to 1 and the heights there "
-        "are unreliable"
+        "albedo/ambient not the camera's; their reflectance is clipped to 1, the heights there "
+        "are unreliable, and those frames guide the fluid without the interior flow"
     )
 
 
@@ -729,7 +729,11 @@ class ReconstructionRun:
             )
             if index == 0:
                 p.state = rec.preroll(p.state, targets)
-            result = rec.advance_frame(p.state, index, targets, p.targets_previous)
+            overbright = None if fields.overbright is None else float(fields.overbright[k])
+            result = rec.advance_frame(
+                p.state, index, targets, p.targets_previous,
+                trust_heights=problem is None and not is_overbright(overbright),
+            )
         if problem is not None:
             tqdm.write(f"torchfluid: warning: frame {index}: {problem}; previous targets held")
         sim_seconds = self.clock.seconds["guided_sph"]
@@ -872,9 +876,7 @@ def _sized_block(
         frame_problem(frames[k], frames[k - 1] if k else None, heights[k]) is None
         for k in range(frames.shape[0])
     ], device=low.device)
-    choice = choose_size(
-        cfg.fluid, low, float(info["pixel_size"]), float(info["fps"]), valid=valid
-    )
+    choice = choose_size(cfg.fluid, low, float(info["pixel_size"]), valid=valid)
     h, w = info["frame_size"]
     ps = float(info["pixel_size"])
     # A walled tank of given water depth keeps that depth exactly (see FluidBlock.fit).

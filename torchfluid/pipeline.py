@@ -20,6 +20,7 @@ import torch
 from torch import Tensor
 
 from torchfluid.config import Config
+from torchfluid.guidance.flow import FlowField, deadbeat_flow, flow_acceleration
 from torchfluid.guidance.fluid import FluidBlock, block_from_config, make_solver, settle
 from torchfluid.guidance.forces import GuidanceForces, GuidanceWeights, guidance_acceleration
 from torchfluid.guidance.schedule import FrameSchedule
@@ -134,9 +135,10 @@ class TargetPairs:
 
 def guidance_hook(
     targets: TargetParticles, weights: GuidanceWeights, solver: WCSPHSolver, pairs: TargetPairs,
-    record: list,
+    record: list, flow: FlowField | None = None,
 ):
-    """The solver's external acceleration for one set of targets (Eq. 2-4).
+    """The solver's external acceleration for one set of targets (Eq. 2-4), plus the relaxation
+    towards the interior ``flow`` at ``weights.w_flow`` when one is given.
 
     The last :class:`GuidanceForces` replaces the content of ``record`` (alpha/coverage metrics).
     """
@@ -147,7 +149,11 @@ def guidance_hook(
             pairs(state.positions, targets.positions), weights, box=solver.box,
         )
         record[:] = [forces]
-        return forces.acceleration
+        if flow is None:
+            return forces.acceleration
+        return forces.acceleration + flow_acceleration(
+            state.velocities, flow.sample(state.positions), weights.w_flow, weights.implicit_dt
+        )
 
     return external
 
@@ -185,9 +191,13 @@ class Reconstructor:
         self.solver = make_solver(b, cfg, device)
         self.schedule = FrameSchedule.from_rates(fps, cfg.guidance.dt, cfg.guidance.interpolate)
         self.weights = GuidanceWeights.from_paper_units(
-            cfg.guidance.w_a, cfg.guidance.w_m, b.h, self.schedule.dt
+            cfg.guidance.w_a, cfg.guidance.w_m, b.h, self.schedule.dt, cfg.guidance.w_flow
         )
         self.columns = target_grid(self.extent_x, self.extent_y, b.spacing, device=device)
+        # the (ny, nx) grid the columns form, x fastest (as target_grid counts them)
+        self.column_shape = (
+            max(1, round(self.extent_y / b.spacing)), max(1, round(self.extent_x / b.spacing))
+        )
         self.target_offset = 0.0  # set from the settled fluid by initial_state()
         self.sizing = "fixed sizes"  # how the block was sized (auto sizing says why)
         self.warnings: list[str] = []  # what makes this run's input unreliable (in the summary)
@@ -287,10 +297,24 @@ class Reconstructor:
                         dt_max=self.schedule.dt)
         return rolled.replace(time=state.time, step=state.step)
 
+    def interior_flow(self, state: FluidState, targets: TargetParticles) -> FlowField | None:
+        """The flow that brings the fluid's surface onto ``targets`` in one frame interval
+        (:func:`~torchfluid.guidance.flow.deadbeat_flow`), or None when ``guidance.w_flow`` is 0.
+        """
+        if self.weights.w_flow <= 0:
+            return None
+        b = self.block
+        ny, nx = self.column_shape
+        return deadbeat_flow(
+            targets.positions[:, 2] + self.target_offset, self.surface(state), self.column_shape,
+            (self.extent_x / nx, self.extent_y / ny), b.floor, b.depth,
+            self.schedule.frame_interval, walls=not self.cfg.sph.periodic,
+        )
+
     @torch.no_grad()
     def advance_frame(
         self, state: FluidState, frame: int, targets: TargetParticles,
-        previous: TargetParticles | None = None,
+        previous: TargetParticles | None = None, trust_heights: bool = True,
     ) -> FrameResult:
         """Guided steps of ``guidance.dt`` towards ``targets`` until one frame interval has passed:
         Psi steps, or more when the divergence guard had to halve some (the fluid's clock never
@@ -298,12 +322,16 @@ class Reconstructor:
 
         With ``guidance.interpolate`` the targets move linearly from ``previous`` to ``targets``
         over the interval; otherwise they jump once, at the frame's start (as in the paper).
+        ``trust_heights=False`` (targets held for a bad frame, or heights flagged unreliable, as
+        over-bright) leaves out the interior flow, which would carry the whole fluid onto them
+        within the frame; Eq. 2-4 still act.
         """
         self.reset_solver_caches()
         record: list[GuidanceForces] = []
         steps: list[StepStats] = []
         pairs = TargetPairs(self.weights.h, PAIR_SKIN * self.weights.h, self.solver.box)
-        hook = guidance_hook(targets, self.weights, self.solver, pairs, record)
+        flow = self.interior_flow(state, targets) if trust_heights else None
+        hook = guidance_hook(targets, self.weights, self.solver, pairs, record, flow)
         interval = self.schedule.frame_interval
         start = state.time
         while state.time - start < interval * (1 - 1e-6):
@@ -311,7 +339,7 @@ class Reconstructor:
             if self.schedule.interpolate and previous is not None:
                 weight = self.schedule.target_weight(state.time + dt - start)
                 hook = guidance_hook(
-                    previous.lerp(targets, weight), self.weights, self.solver, pairs, record
+                    previous.lerp(targets, weight), self.weights, self.solver, pairs, record, flow
                 )
             state, stats = self.solver.step(state, dt, hook)
             steps.append(stats)

@@ -6,13 +6,8 @@ import pytest
 import torch
 
 from torchfluid.config import FluidConfig
-from torchfluid.guidance.sizing import (
-    MAX_LAG_REFINEMENT,
-    TRACKING_SPEED,
-    choose_size,
-    surface_speed,
-    wavelength_range,
-)
+from torchfluid.guidance.fluid import FluidBlock
+from torchfluid.guidance.sizing import choose_size, wavelength_range
 
 PIXEL = 1 / 128
 
@@ -73,46 +68,33 @@ def travelling(wavelength, speed_mps, frames=4, fps=25.0, amplitude=0.01):
     ]).float()
 
 
-def test_surface_speed_is_the_rms_rate_of_change():
-    c = 0.2  # phase speed, m/s: dz/dt = -A k c cos(...), RMS A k c / sqrt(2)
-    z = travelling(0.4, c, frames=2)
-    expected = 0.01 * (2 * math.pi / 0.4) * c / math.sqrt(2)
-    # A frame difference of a sine is itself a sine, shrunk by sinc(k c / fps / 2).
-    shrink = math.sin(math.pi * c / 25.0 / 0.4) / (math.pi * c / 25.0 / 0.4)
-    assert surface_speed(z, 25.0) == pytest.approx(expected * shrink, rel=0.02)
-    assert surface_speed(z[:1], 25.0) == 0.0
-
-
-def test_lag_cap_makes_a_fast_surface_finer():
+def test_the_surface_speed_does_not_change_the_size():
+    """Only the wavelengths size the fluid: the interior flow guidance closes the lag a fast
+    surface used to open (docs/BENCHMARKS.md, "Is auto sizing at the knee?")."""
     cfg = FluidConfig(spacing="auto", depth="auto")
-    slow = choose_size(cfg, travelling(0.4, 0.05), PIXEL, fps=25.0)
-    fast = choose_size(cfg, travelling(0.4, 1.0), PIXEL, fps=25.0)
+    slow = choose_size(cfg, travelling(0.4, 0.05), PIXEL)
+    fast = choose_size(cfg, travelling(0.4, 1.0), PIXEL)
+    assert fast.spacing == pytest.approx(slow.spacing, rel=1e-3)
     assert slow.spacing == pytest.approx(slow.wavelengths.finest / cfg.points_per_wavelength)
-    cap = cfg.lag_pixels * PIXEL * TRACKING_SPEED / fast.surface_speed
-    assert fast.spacing == pytest.approx(cap) and fast.spacing < slow.spacing
-    assert "lag cap" in fast.reason
-    off = choose_size(FluidConfig(spacing="auto", depth="auto", lag_pixels=0),
-                      travelling(0.4, 1.0), PIXEL, fps=25.0)
-    assert off.spacing == pytest.approx(slow.spacing, rel=1e-3)
-
-
-def test_lag_cap_refines_at_most_by_its_bound():
-    """A noisy field looks fast: the cap stops at MAX_LAG_REFINEMENT x finer."""
-    cfg = FluidConfig(spacing="auto", depth="auto")
-    frantic = choose_size(cfg, travelling(0.4, 5.0), PIXEL, fps=25.0)  # half a wave a frame
-    rule = frantic.wavelengths.finest / cfg.points_per_wavelength
-    assert frantic.spacing == pytest.approx(rule / MAX_LAG_REFINEMENT)
 
 
 def test_invalid_frames_do_not_size_the_fluid():
-    """A black or saturated frame between good ones is a jump, not a fast surface."""
+    """A black or saturated frame between good ones is no wave: it is left out of the spectrum."""
     cfg = FluidConfig(spacing="auto", depth="auto")
-    z = travelling(0.4, 0.05, frames=5)
+    z = travelling(0.1, 0.05, frames=5)
     broken = z.clone()
-    broken[2] = 0.5  # a garbage height field, 50 cm up
+    broken[2] = 0.5 * torch.rand_like(broken[2])  # a garbage height field
     valid = torch.tensor([True, True, False, True, True])
-    clean = choose_size(cfg, z, PIXEL, fps=25.0)
-    skipped = choose_size(cfg, broken, PIXEL, fps=25.0, valid=valid)
+    clean = choose_size(cfg, z, PIXEL)
+    skipped = choose_size(cfg, broken, PIXEL, valid=valid)
     assert skipped.spacing == pytest.approx(clean.spacing, rel=0.02)
-    assert skipped.surface_speed == pytest.approx(clean.surface_speed, rel=0.02)
-    assert choose_size(cfg, broken, PIXEL, fps=25.0).surface_speed > 10 * clean.surface_speed
+    assert choose_size(cfg, broken, PIXEL).spacing < 0.5 * clean.spacing
+
+
+@pytest.mark.parametrize("asked, expected", [(0.048, 0.03), (0.03, 0.03), (0.029, 0.02)])
+def test_a_walled_tank_rounds_towards_the_finer_tiling(asked, expected):
+    """A 0.6 m tank 0.18 m deep tiles at 0.06, 0.03, 0.02 ... m: a request between two of them
+    (what resolves the waves) takes the finer one, even when the coarser is nearer."""
+    b = FluidBlock.fit(0.6, 0.6, asked, 0.18, 0.0, 2.0, False, keep_depth=True)
+    assert b.spacing == pytest.approx(expected)
+    assert b.depth == pytest.approx(0.18)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
@@ -57,14 +56,16 @@ class FluidBlock:
     ) -> FluidBlock:
         """The block nearest to the requested spacing and depth that tiles the patch.
 
-        With ``keep_depth`` the spacing is the one nearest to the request (by ratio, within a
-        factor 2) that tiles the depth as well, to 1 %: a tank of known water depth is modelled
-        with its own volume of water (otherwise the depth is rounded to whole layers).
+        With ``keep_depth`` the spacing is the coarsest one no coarser than the request (down
+        to half of it) that tiles the depth as well, to 1 %: a tank of known water depth is
+        modelled with its own volume of water (otherwise the depth is rounded to whole layers).
+        The request is what resolves the waves (auto sizing), so it rounds towards finer; the
+        nearest coarser one is taken only when nothing tiles within that factor 2.
 
         >>> round(FluidBlock.fit(1.0, 1.0, 0.03, 0.2, 0.0, 2.0, True).spacing, 6)  # 33 per side
         0.030303
-        >>> b = FluidBlock.fit(0.6, 0.6, 0.033, 0.18, 0.0, 2.0, False, keep_depth=True)
-        >>> round(b.spacing, 6), round(b.depth, 6)  # 20 per side, 6 layers
+        >>> b = FluidBlock.fit(0.6, 0.6, 0.048, 0.18, 0.0, 2.0, False, keep_depth=True)
+        >>> round(b.spacing, 6), round(b.depth, 6)  # 20 per side, 6 layers (0.06 m is coarser)
         (0.03, 0.18)
         """
         if spacing <= 0 or depth <= 0:
@@ -76,8 +77,11 @@ class FluidBlock:
                 k for k in range(max(2, n // 2), 2 * n + 1)
                 if abs(round(depth * k / side) * side / k - depth) <= 0.01 * depth
             ]
-            if tiling:
-                n = min(tiling, key=lambda k: abs(math.log(k * spacing / side)))
+            fine_enough = [k for k in tiling if side / k <= spacing * (1 + 1e-9)]
+            if fine_enough:
+                n = min(fine_enough)
+            elif tiling:
+                n = max(tiling)
         s = side / n
         layers = max(2, round(depth / s))
         if layers * s > 10 * max(extent_x, extent_y):

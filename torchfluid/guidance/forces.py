@@ -33,20 +33,24 @@ class GuidanceWeights:
         w_a: position traction, m/s^2 (the paper's 0.5/h with h in metres).
         w_m: velocity guidance, 1/s (the paper's 0.015/h).
         h: kernel support radius, metres.
-        volume: particle volume V0 = spacing^3 that makes the target kernel dimensionless.
+        implicit_dt: step over which Eq. 4 (and the interior flow) are taken implicitly; 0 for
+            Eq. 4 as written.
+        w_flow: interior flow guidance rate, 1/s (:mod:`torchfluid.guidance.flow`; 0: off).
     """
 
     w_a: float
     w_m: float
     h: float
     implicit_dt: float = 0.0
+    w_flow: float = 0.0
 
     @classmethod
     def from_paper_units(
-        cls, w_a: float, w_m: float, h: float, implicit_dt: float = 0.0
+        cls, w_a: float, w_m: float, h: float, implicit_dt: float = 0.0, w_flow: float = 0.0
     ) -> GuidanceWeights:
-        """``w_a`` and ``w_m`` given in units of 1/h, as in the paper (0.5 and 0.015)."""
-        return cls(w_a=w_a / h, w_m=w_m / h, h=h, implicit_dt=implicit_dt)
+        """``w_a`` and ``w_m`` given in units of 1/h, as in the paper (0.5 and 0.015); ``w_flow``
+        in 1/s."""
+        return cls(w_a=w_a / h, w_m=w_m / h, h=h, implicit_dt=implicit_dt, w_flow=w_flow)
 
 
 @dataclass(frozen=True)

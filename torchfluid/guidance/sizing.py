@@ -11,16 +11,10 @@ low-frequency heights, as energy-weighted RMS values that lean towards either en
 
 For a single wave both are its wavelength; for a spectrum they bracket its energetic part.
 
-A fast surface needs a finer fluid than its wavelengths say: the guided fluid trails a surface
-moving at ``V`` by about ``V tau``, and its relaxation time ``tau`` grows with the spacing (the
-weights scale as 1/h), ``tau ~ spacing / TRACKING_SPEED``. ``fluid.lag_pixels`` caps that lag:
-``spacing <= lag_pixels * pixel_size * TRACKING_SPEED / V_rms``, with ``V_rms`` the RMS rate of
-change of the first frames' low-frequency heights, and at most ``MAX_LAG_REFINEMENT`` times finer
-than the wavelength rule. The cap bites on surge and the SPH tank only,
-which want about 10 particles per finest wavelength where the other scenes want 6.5.
-TRACKING_SPEED was calibrated on those two charts; a held-out check (the same scenes at other
-amplitudes) shows the knee does not move with the surface speed, so the cap is a fit rather than
-the explanation (docs/BENCHMARKS.md, "Is auto sizing at the knee?").
+The rule used to carry a second, calibrated cap for fast surfaces (the guided fluid lagged a moving
+surface by more the coarser it was). The interior flow guidance (:mod:`torchfluid.guidance.flow`)
+closes the gap to each frame's targets within the frame, so the lag and the cap went
+(docs/BENCHMARKS.md, "Is auto sizing at the knee?").
 """
 
 from __future__ import annotations
@@ -32,13 +26,6 @@ import torch
 from torch import Tensor
 
 from torchfluid.config import FluidConfig
-
-#: Spacing over relaxation time of the guided fluid, m/s (potential-flow V_g at w_m = 0.5/h):
-#: calibrated on the surge and sph_tank spacing charts, see the module doc.
-TRACKING_SPEED = 0.25
-#: The lag cap refines the wavelength rule's spacing by at most this factor (8x the particles):
-#: a noisy height field has a fast "surface" and would otherwise size an enormous fluid.
-MAX_LAG_REFINEMENT = 2.0
 
 
 @dataclass(frozen=True)
@@ -57,7 +44,6 @@ class SizeChoice:
     depth: float
     wavelengths: WavelengthRange
     reason: str
-    surface_speed: float = 0.0
 
 
 def wavelength_range(low: Tensor, pixel_size: float) -> WavelengthRange:
@@ -113,33 +99,13 @@ def _detrend(z: Tensor) -> Tensor:
     return (flat - (basis.T @ coef).T).reshape(z.shape)
 
 
-def surface_speed(low: Tensor, fps: float, valid: Tensor | None = None) -> float:
-    """RMS rate of change of (T, 1, H, W) heights between consecutive frames, m/s.
-
-    Only pairs of consecutive frames that are both ``valid`` (T,) count; 0 when there is none.
-
-    >>> round(surface_speed(torch.stack([torch.zeros(1, 4, 4), torch.ones(1, 4, 4)]), 25.0), 3)
-    25.0
-    """
-    if low.ndim != 4 or low.shape[1] != 1:
-        raise ValueError(f"heights must be (T, 1, H, W), got {tuple(low.shape)}")
-    pairs = torch.ones(max(low.shape[0] - 1, 0), dtype=torch.bool, device=low.device)
-    if valid is not None:
-        pairs = valid[1:] & valid[:-1]
-    if not bool(pairs.any()):
-        return 0.0
-    diff = low[1:][pairs].double() - low[:-1][pairs].double()
-    return float(diff.pow(2).mean().sqrt() * fps)
-
-
 def choose_size(
-    cfg: FluidConfig, low: Tensor, pixel_size: float, fps: float | None = None,
-    valid: Tensor | None = None,
+    cfg: FluidConfig, low: Tensor, pixel_size: float, valid: Tensor | None = None
 ) -> SizeChoice:
     """Spacing and depth for ``cfg`` (each ``auto`` or metres) from the first frames' low field.
 
-    ``fps`` enables the lag cap on the spacing (see the module doc). ``valid`` (T,) marks the
-    frames to size from: a black, saturated or dropped frame's heights are no wave.
+    ``valid`` (T,) marks the frames to size from: a black, saturated or dropped frame's heights
+    are no wave.
 
     >>> from torchfluid.config import FluidConfig
     >>> x = (torch.arange(64) + 0.5) / 64
@@ -152,21 +118,11 @@ def choose_size(
         waves = wavelength_range(low[valid], pixel_size)
     else:
         waves = wavelength_range(low, pixel_size)
-    speed = surface_speed(low, fps, valid) if fps else 0.0
     why = []
     if cfg.spacing == "auto":
         lo, hi = cfg.spacing_bounds
         raw = waves.finest / cfg.points_per_wavelength
         reason = f"finest wavelength {waves.finest:.3g} m / {cfg.points_per_wavelength:g}"
-        if cfg.lag_pixels > 0 and speed > 0:
-            cap = max(cfg.lag_pixels * pixel_size * TRACKING_SPEED / speed,
-                      raw / MAX_LAG_REFINEMENT)
-            if cap < raw:
-                raw = cap
-                reason = (
-                    f"{cfg.lag_pixels:g}-pixel lag cap at surface speed {speed:.3g} m/s "
-                    f"(the {reason} is {waves.finest / cfg.points_per_wavelength:.4g} m)"
-                )
         spacing = min(max(raw, lo), hi)
         why.append(
             f"spacing {spacing:.4g} m = {reason}"
@@ -186,4 +142,4 @@ def choose_size(
         depth = float(cfg.depth)
     if not math.isfinite(spacing) or not math.isfinite(depth):
         raise ValueError(f"could not size the fluid: spacing {spacing}, depth {depth}")
-    return SizeChoice(spacing, depth, waves, "; ".join(why) or "fixed sizes", speed)
+    return SizeChoice(spacing, depth, waves, "; ".join(why) or "fixed sizes")

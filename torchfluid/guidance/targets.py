@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from torchfluid.guidance.flow import potential_flow
 from torchfluid.scenes.grid import sample_grid
 
 
@@ -75,7 +76,8 @@ def potential_surface_velocity(
 
     For irrotational flow over a flat floor at ``depth``, a surface mode of wavevector k rising
     at ``w(k)`` moves sideways at ``u(k) = i k/|k| coth(|k| depth) w(k)`` (deep water: |u| = |w|;
-    shallow water: mass conservation, ``du/dx depth = -dz/dt``). The video shows only ``dz/dt``;
+    shallow water: mass conservation, ``du/dx depth = -dz/dt``): the surface level of
+    :func:`~torchfluid.guidance.flow.potential_flow`. The video shows only ``dz/dt``;
     this supplies the horizontal velocity the paper's V_g leaves at zero. With ``walls`` the field
     is mirrored at the patch edges (no flow through a wall), otherwise taken as periodic.
 
@@ -97,23 +99,8 @@ def potential_surface_velocity(
     """
     if dz_dt.ndim != 4 or dz_dt.shape[1] != 1:
         raise ValueError(f"dz_dt must be (B, 1, H, W), got {tuple(dz_dt.shape)}")
-    if depth <= 0:
-        raise ValueError(f"depth must be > 0, got {depth}")
-    h, w = dz_dt.shape[-2:]
-    field = dz_dt.to(torch.float64)
-    if walls:  # even extension: cosine modes, zero normal velocity at the walls
-        field = torch.cat([field, field.flip(-1)], dim=-1)
-        field = torch.cat([field, field.flip(-2)], dim=-2)
-    ny, nx = field.shape[-2:]
-    kx = 2 * torch.pi * torch.fft.fftfreq(nx, d=pixel_size, dtype=torch.float64)
-    ky = 2 * torch.pi * torch.fft.fftfreq(ny, d=pixel_size, dtype=torch.float64)
-    kyy, kxx = torch.meshgrid(ky, kx, indexing="ij")
-    k = torch.sqrt(kxx**2 + kyy**2)
-    gain = torch.where(k > 0, 1.0 / (k * torch.tanh(k.clamp_min(1e-12) * depth)), 0.0)
-    spectrum = torch.fft.fft2(field)
-    u = torch.fft.ifft2(1j * kxx * gain * spectrum).real
-    v = torch.fft.ifft2(1j * kyy * gain * spectrum).real
-    return torch.cat([u[..., :h, :w], v[..., :h, :w]], dim=1).to(dz_dt.dtype)
+    flow = potential_flow(dz_dt, (pixel_size, pixel_size), depth, walls, heights=[depth])
+    return flow[:, 0, :2]
 
 
 def make_targets(

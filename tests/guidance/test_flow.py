@@ -1,0 +1,150 @@
+"""Interior flow guidance: the potential flow against Airy theory, its sampling, the deadbeat rise
+rate, and a tiny guided run whose surface the flow alone carries onto the targets."""
+
+import math
+
+import pytest
+import torch
+
+from tests.test_pipeline import EXTENT, PIXELS, standing_wave, tiny_config
+from torchfluid.guidance.flow import (
+    FLOW_LEVELS,
+    FlowField,
+    deadbeat_flow,
+    flow_acceleration,
+    potential_flow,
+)
+from torchfluid.pipeline import Reconstructor
+
+N = 64
+LENGTH = 1.0
+CELL = (LENGTH / N, LENGTH / N)
+X = (torch.arange(N, dtype=torch.float64) + 0.5) * (LENGTH / N)
+
+
+@pytest.mark.parametrize("depth", [0.05, 0.2, 1.0])  # shallow, intermediate, deep (k d = 0.3-6)
+def test_single_mode_matches_airy_theory(depth):
+    """w = cos(k x): w(zeta) = cos(k x) sinh(k zeta)/sinh(k d), u(zeta) = -sin(k x) cosh/sinh
+    (continuity: du/dx = -dw/dz, the fluid moves towards where the surface rises)."""
+    k = 2 * math.pi / LENGTH
+    rise = torch.cos(k * X).expand(1, 1, N, N)
+    heights = [depth, 0.5 * depth, 0.0]
+    v = potential_flow(rise, CELL, depth, walls=False, heights=heights)[0]  # (L, 3, N, N)
+    for level, zeta in enumerate(heights):
+        w_ref = torch.cos(k * X) * math.sinh(k * zeta) / math.sinh(k * depth)
+        u_ref = -torch.sin(k * X) * math.cosh(k * zeta) / math.sinh(k * depth)
+        assert torch.allclose(v[level, 2, 0], w_ref, atol=1e-9)
+        assert torch.allclose(v[level, 0, 0], u_ref, atol=1e-9)
+        assert v[level, 1].abs().max() < 1e-9  # a wave along x moves nothing along y
+
+
+def test_flow_is_divergence_free_and_still_at_the_floor():
+    """du/dx + dv/dy + dw/dz = 0 inside (central differences), w = 0 on the floor."""
+    xx, yy = torch.meshgrid(X, X, indexing="xy")
+    rise = (torch.cos(2 * math.pi * xx) * torch.sin(4 * math.pi * yy)
+            + 0.5 * torch.cos(6 * math.pi * xx))[None, None]
+    depth, dz = 0.3, 1e-4
+    v = potential_flow(rise, CELL, depth, walls=False, heights=[0.15 + dz, 0.15, 0.15 - dz, 0.0])[0]
+    dw_dz = (v[0, 2] - v[2, 2]) / (2 * dz)
+    du_dx = torch.gradient(v[1, 0], spacing=CELL[0], dim=1)[0]
+    dv_dy = torch.gradient(v[1, 1], spacing=CELL[1], dim=0)[0]
+    inner = (slice(2, -2), slice(2, -2))
+    divergence = (du_dx + dv_dy + dw_dz)[inner]
+    assert divergence.abs().max() < 0.01 * dw_dz[inner].abs().max()
+    assert v[3, 2].abs().max() < 1e-9
+
+
+def test_walls_stop_the_flow_through_them():
+    """In a tank (mirrored field) the sloshing mode's horizontal velocity vanishes at the walls
+    and matches the cosine mode inside: u = sin(pi x / L) coth(pi d / L) at the surface."""
+    depth = 0.2
+    rise = torch.cos(math.pi * X / LENGTH).expand(1, 1, N, N)  # left half rises
+    u = potential_flow(rise, CELL, depth, walls=True, heights=[depth])[0, 0, 0, 0]
+    k = math.pi / LENGTH
+    reference = -torch.sin(k * X) / math.tanh(k * depth)  # fluid moves left, towards the rise
+    assert torch.allclose(u, reference, atol=1e-6)
+    assert abs(u[0].item()) < 0.05 * abs(u).max().item()
+    assert abs(u[-1].item()) < 0.05 * abs(u).max().item()
+
+
+def test_deep_water_does_not_overflow():
+    rise = torch.cos(2 * math.pi * X).expand(1, 1, N, N)
+    v = potential_flow(rise, CELL, 1e3, walls=False, heights=[1e3, 1e3 - 0.5, 0.0])
+    assert torch.isfinite(v).all()
+    assert v[0, 0, 2].abs().max().item() == pytest.approx(1.0, abs=2e-3)  # surface: w itself
+    assert v[0, 1, 2].abs().max().item() == pytest.approx(math.exp(-math.pi), rel=1e-2)
+
+
+def test_sample_interpolates_between_levels_and_clamps_outside():
+    """A uniform rise stretches the column linearly: w = rise * zeta / d at any depth."""
+    field = deadbeat_flow(torch.full((16,), 0.02), torch.zeros(16), (4, 4), (0.25, 0.25),
+                          floor=-0.4, depth=0.4, frame_interval=0.04, walls=True)
+    assert isinstance(field, FlowField) and field.levels.shape == (FLOW_LEVELS, 3, 4, 4)
+    z = torch.tensor([0.1, 0.0, -0.13, -0.4, -0.5])  # above, at, inside, at and below the floor
+    positions = torch.stack([torch.full_like(z, 0.3), torch.full_like(z, 0.6), z], dim=1)
+    v = field.sample(positions)
+    rise = 0.02 / 0.04
+    expected = rise * ((z + 0.4) / 0.4).clamp(0, 1)
+    assert torch.allclose(v[:, 2], expected, atol=1e-6)
+    assert v[:, :2].abs().max() < 1e-6
+
+
+def test_deadbeat_rise_rate_closes_the_gap_in_one_interval():
+    """Where the surface lies below its target the flow rises at gap / T, and sinks above it."""
+    gap = torch.tensor([0.01, -0.01, 0.01, -0.01])  # a checkerboard over a 2 x 2 column grid
+    field = deadbeat_flow(gap, torch.zeros(4), (2, 2), (0.5, 0.5), floor=-10.0, depth=10.0,
+                          frame_interval=0.04, walls=False)
+    surface = torch.tensor([[0.25, 0.25, 0.0], [0.75, 0.25, 0.0]], dtype=torch.float32)
+    w = field.sample(surface)[:, 2]
+    assert w.tolist() == pytest.approx([0.25, -0.25], rel=1e-5)
+
+
+def test_deadbeat_flow_rejects_mismatched_columns():
+    with pytest.raises(ValueError, match="2 x 3 columns"):
+        deadbeat_flow(torch.zeros(5), torch.zeros(5), (2, 3), (0.1, 0.1), -1.0, 1.0, 0.04, False)
+
+
+def test_implicit_relaxation_never_overshoots():
+    """At rate x dt = 100 an explicit step would overshoot the flow 100-fold; backward Euler
+    lands just short of it."""
+    v, flow, rate, dt = torch.zeros(1, 3), torch.ones(1, 3), 1e4, 0.01
+    v_next = v + dt * flow_acceleration(v, flow, rate, implicit_dt=dt)
+    assert ((v_next > 0.98) & (v_next <= 1.0)).all()
+
+
+@pytest.fixture(scope="module")
+def settled_flow():
+    cfg = tiny_config("guidance.w_a=0", "guidance.w_m=0", "guidance.w_flow=40")
+    rec = Reconstructor(cfg, (PIXELS, PIXELS), EXTENT / PIXELS, 25.0, torch.device("cpu"))
+    return rec, rec.initial_state()
+
+
+def test_the_flow_alone_carries_the_surface_onto_the_targets(settled_flow):
+    """With Eq. 2 and 4 off, w_flow = 40/s brings the settled surface most of the way onto a
+    standing wave's crest within a few frames; with it off too the surface stays flat."""
+    rec, state = settled_flow
+    low = standing_wave(0.012, 0.1, 0.4)  # the crest, held
+    goal = rec.targets(low, None).positions[:, 2] + rec.target_offset
+    start = (rec.surface(state) - goal).pow(2).mean().sqrt().item()
+    for frame in range(4):
+        result = rec.advance_frame(state, frame, rec.targets(low, None))
+        state = result.state
+    after = (result.surface - goal).pow(2).mean().sqrt().item()
+    assert after < 0.3 * start
+    assert sum(s.rollbacks for s in result.steps) == 0
+
+
+def test_untrusted_heights_get_no_flow(settled_flow):
+    """trust_heights=False (held or over-bright frames) leaves the flow out: the surface stays
+    flat."""
+    rec, state = settled_flow
+    result = rec.advance_frame(state, 0, rec.targets(standing_wave(0.012, 0.1, 0.4), None),
+                               trust_heights=False)
+    assert (result.surface - result.surface.mean()).abs().max().item() < 0.002
+
+
+def test_no_flow_when_the_rate_is_zero(settled_flow):
+    rec, state = settled_flow
+    off = Reconstructor(tiny_config("guidance.w_flow=0"), (PIXELS, PIXELS), EXTENT / PIXELS,
+                        25.0, torch.device("cpu"))
+    assert off.interior_flow(state, rec.targets(torch.zeros(1, PIXELS, PIXELS), None)) is None
