@@ -2,6 +2,7 @@
 the target offset, and bad configs."""
 
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -293,3 +294,40 @@ def test_auto_sizing_is_logged_in_the_summary(tmp_path):
     assert "finest wavelength" in summary["sizing"] and "longest wavelength" in summary["sizing"]
     assert 0.08 <= summary["spacing"] <= 0.2
     assert summary["depth"] >= 2 * summary["spacing"] - 1e-9
+
+
+CONFIGS = sorted(p.name for p in Path("configs").glob("*.yaml") if p.name != "defaults.yaml")
+TINY_RUN = [
+    "scene.frames=2", "scene.resolution=16", "guidance.settle_time=0.02",
+    "fluid.spacing_bounds=[0.1, 0.2]", "output.render_video=false", "output.image_every=0",
+    "output.points_every=0", "output.particles=false",
+]
+TINY_TANK = ["scene.tank.spacing=0.1", "scene.tank.shake_time=0.02"]
+
+
+def _tiny_run(name: str, device: str, out: Path) -> dict:
+    from torchfluid.experiment import reconstruct
+    from torchfluid.runtime import read_json
+
+    overrides = [*TINY_RUN, *(TINY_TANK if name == "sph_tank.yaml" else []), f"device={device}"]
+    cfg = load_config(f"configs/{name}", overrides)
+    return read_json(reconstruct(cfg, out, progress=False) / "metrics.json")["summary"]
+
+
+@pytest.mark.parametrize("name", CONFIGS)
+def test_every_config_runs_end_to_end(name, tmp_path):
+    """Every case in configs/ reconstructs (tiny: 16 px, 2 frames) and gives finite errors."""
+    assert len(CONFIGS) >= 6
+    summary = _tiny_run(name, "cpu", tmp_path / "run")
+    assert math.isfinite(summary["surface_rmse_mean"]) and summary["particles"] > 0
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("name", CONFIGS)
+def test_every_config_runs_on_cuda(name, tmp_path):
+    """The same on CUDA, and the same errors as on the CPU to float32 rounding (chaos aside,
+    2 frames are too short for paths to part)."""
+    gpu = _tiny_run(name, "cuda", tmp_path / "gpu")
+    cpu = _tiny_run(name, "cpu", tmp_path / "cpu")
+    assert gpu["particles"] == cpu["particles"]
+    assert gpu["surface_rmse_mean"] == pytest.approx(cpu["surface_rmse_mean"], rel=0.05, abs=1e-4)

@@ -67,8 +67,8 @@ def potential_flow(
         field = torch.cat([field, field.flip(-1)], dim=-1)
         field = torch.cat([field, field.flip(-2)], dim=-2)
     ny, nx = field.shape[-2:]
-    kx = 2 * torch.pi * torch.fft.fftfreq(nx, d=cell[0], dtype=torch.float64)
-    ky = 2 * torch.pi * torch.fft.fftfreq(ny, d=cell[1], dtype=torch.float64)
+    kx = 2 * torch.pi * torch.fft.fftfreq(nx, d=cell[0], dtype=torch.float64, device=field.device)
+    ky = 2 * torch.pi * torch.fft.fftfreq(ny, d=cell[1], dtype=torch.float64, device=field.device)
     kyy, kxx = torch.meshgrid(ky, kx, indexing="ij")
     k = torch.sqrt(kxx**2 + kyy**2)
     kc = k.clamp_min(1e-12)

@@ -63,12 +63,12 @@ def wavelength_range(low: Tensor, pixel_size: float) -> WavelengthRange:
     _, _, h, w = low.shape
     z = _detrend(low.double())
     window = torch.outer(
-        torch.hann_window(h, periodic=False, dtype=z.dtype),
-        torch.hann_window(w, periodic=False, dtype=z.dtype),
+        torch.hann_window(h, periodic=False, dtype=z.dtype, device=z.device),
+        torch.hann_window(w, periodic=False, dtype=z.dtype, device=z.device),
     )
     power = torch.fft.rfft2(z * window).abs().pow(2).mean(dim=(0, 1))  # (H, W//2+1)
-    ky = torch.fft.fftfreq(h, d=pixel_size, dtype=z.dtype)[:, None]
-    kx = torch.fft.rfftfreq(w, d=pixel_size, dtype=z.dtype)[None, :]
+    ky = torch.fft.fftfreq(h, d=pixel_size, dtype=z.dtype, device=z.device)[:, None]
+    kx = torch.fft.rfftfreq(w, d=pixel_size, dtype=z.dtype, device=z.device)[None, :]
     freq = torch.sqrt(kx * kx + ky * ky)  # cycles per metre
     # rfft keeps half the kx axis: columns other than 0 and Nyquist stand for two.
     weight = torch.full_like(power, 2.0)
@@ -90,7 +90,8 @@ def _detrend(z: Tensor) -> Tensor:
     """(T, 1, H, W) minus each frame's least-squares plane a + b x + c y."""
     _, _, h, w = z.shape
     yy, xx = torch.meshgrid(
-        torch.linspace(-1, 1, h, dtype=z.dtype), torch.linspace(-1, 1, w, dtype=z.dtype),
+        torch.linspace(-1, 1, h, dtype=z.dtype, device=z.device),
+        torch.linspace(-1, 1, w, dtype=z.dtype, device=z.device),
         indexing="ij",
     )
     basis = torch.stack([torch.ones_like(xx), xx, yy]).reshape(3, -1)  # (3, HW)
