@@ -277,6 +277,45 @@ def test_a_lambertian_scene_has_no_overbright_pixels_and_no_warning(tmp_path):
     metrics = read_json(reconstruct(cfg, tmp_path / "run", progress=False) / "metrics.json")
     assert [r["overbright_fraction"] for r in metrics["frames"]] == [0.0, 0.0]
     assert metrics["summary"]["overbright_frames"] == 0 and metrics["summary"]["warnings"] == []
+    assert metrics["summary"]["noisy_frames"] == 0
+    assert all(r["signal_to_noise"] > 10 for r in metrics["frames"])
+
+
+@pytest.mark.parametrize("sigma", [0.01, 0.03, 0.1])
+def test_noise_sigma_recovers_the_injected_noise(sigma):
+    """White noise on a smoothly shaded wave: the estimate is the injected std (the shading
+    itself, curvature and all, reads as almost nothing)."""
+    from torchfluid.heightfield.stage import noise_sigma
+
+    x = torch.linspace(0, 1, 128)
+    shading = (0.5 + 0.1 * torch.sin(2 * math.pi * 3 * x)[None, :] * torch.cos(
+        2 * math.pi * 2 * x)[:, None]).expand(2, 1, 128, 128)
+    assert noise_sigma(shading).max() < 0.002
+    g = torch.Generator().manual_seed(1)
+    noisy = shading + sigma * torch.randn(shading.shape, generator=g)
+    assert noise_sigma(noisy).tolist() == pytest.approx([sigma, sigma], rel=0.05)
+
+
+def test_noisy_frames_are_counted_warned_and_guide_without_the_flow(tmp_path, capsys):
+    """Sensor noise of 0.03 on gentle_waves (signal-to-noise about 2.7): every frame is counted,
+    one warning is printed, and the run equals the same run with the interior flow off."""
+    from torchfluid.experiment import reconstruct
+    from torchfluid.runtime import read_json
+
+    base = ["scene.frames=3", "scene.resolution=32", "fluid.spacing=0.1", "fluid.depth=0.2",
+            "guidance.settle_time=0.05", "output.render_video=false", "output.image_every=0",
+            "output.points_every=0", "scene.shading.noise_std=0.03"]
+    noisy = read_json(reconstruct(load_config("configs/gentle_waves.yaml", base),
+                                  tmp_path / "on", progress=False) / "metrics.json")
+    assert capsys.readouterr().out.count("times its sensor noise") == 1
+    summary = noisy["summary"]
+    assert summary["noisy_frames"] == 3
+    assert any("sensor noise" in w for w in summary["warnings"])
+    assert all(r["signal_to_noise"] < 4 for r in noisy["frames"])
+    off = read_json(reconstruct(
+        load_config("configs/gentle_waves.yaml", [*base, "guidance.w_flow=0"]), tmp_path / "off",
+        progress=False) / "metrics.json")
+    assert summary["surface_rmse_mean"] == off["summary"]["surface_rmse_mean"]
 
 
 def test_auto_sizing_is_logged_in_the_summary(tmp_path):

@@ -162,6 +162,7 @@ def bench_failures(quick: bool, device: torch.device) -> dict:
             "surface_rmse_rel": s.get("surface_rmse_rel"),
             "held_frames": s.get("held_frames"),
             "overbright_frames": s.get("overbright_frames"),
+            "noisy_frames": s.get("noisy_frames"),
             "warnings": s.get("warnings"),
             "particles": s.get("particles"),
             "rollbacks": s.get("rollbacks"),

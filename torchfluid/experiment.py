@@ -61,9 +61,11 @@ from torchfluid.guidance.targets import TargetParticles
 from torchfluid.heightfield.light import Light
 from torchfluid.heightfield.run import input_chunks, side_by_side
 from torchfluid.heightfield.stage import (
+    NOISY_SIGNAL_TO_NOISE,
     OVERBRIGHT_REFLECTANCE,
     OVERBRIGHT_WARN_FRACTION,
     build_stage,
+    is_noisy,
     is_overbright,
     stage_warnings,
 )
@@ -102,6 +104,7 @@ METRIC_KEYS = (
     "surface_to_target_rmse", "surface_rmse", "heightfield_rmse", "depth_rmse",
     "depth_rmse_static", "target_alpha_mean", "target_coverage_mean",
     "psnr_low", "psnr_detail", "ssim_low", "ssim_detail", "overbright_fraction",
+    "signal_to_noise",
 )
 SIM_KEYS = ("dt", "max_speed", "density_error", "mean_neighbors", "rollbacks", "neighbor_rebuilds")
 IMAGE_KEYS = ("psnr_low", "psnr_detail", "ssim_low", "ssim_detail")
@@ -476,15 +479,32 @@ def summarize(
         "rollbacks": int(sum(r["rollbacks"] for r in log.rows)),
         "held_frames": int(sum(1 for r in log.rows if r.get("frame_problem"))),
         "overbright_frames": int(sum(1 for r in log.rows if _overbright(r))),
+        "noisy_frames": int(sum(1 for r in log.rows if _noisy(r))),
         "sizing": rec.sizing,
-        "warnings": rec.warnings + ([overbright_warning(log.rows)] if any(
-            _overbright(r) for r in log.rows) else []),
+        "warnings": rec.warnings
+        + ([overbright_warning(log.rows)] if any(_overbright(r) for r in log.rows) else [])
+        + ([noisy_warning(log.rows)] if any(_noisy(r) for r in log.rows) else []),
     }
 
 
 def _overbright(row: dict[str, Any]) -> bool:
     """Whether a used frame (not one held for a frame problem) had many over-bright pixels."""
     return is_overbright(row.get("overbright_fraction")) and not row.get("frame_problem")
+
+
+def _noisy(row: dict[str, Any]) -> bool:
+    """Whether a used frame (not one held for a frame problem) was noisy."""
+    return is_noisy(row.get("signal_to_noise")) and not row.get("frame_problem")
+
+
+def noisy_warning(rows: list[dict[str, Any]]) -> str:
+    """The warning for noisy frames (``signal_to_noise`` in ``rows``)."""
+    bad = [r["signal_to_noise"] for r in rows if _noisy(r)]
+    return (
+        f"{len(bad)} of {len(rows)} frames vary in brightness by less than "
+        f"{NOISY_SIGNAL_TO_NOISE:g} times their sensor noise (down to {min(bad):.1f} times): "
+        "the heights carry the noise, and those frames guide the fluid without the interior flow"
+    )
 
 
 def overbright_warning(rows: list[dict[str, Any]]) -> str:
@@ -730,9 +750,11 @@ class ReconstructionRun:
             if index == 0:
                 p.state = rec.preroll(p.state, targets)
             overbright = None if fields.overbright is None else float(fields.overbright[k])
+            snr = None if fields.signal_to_noise is None else float(fields.signal_to_noise[k])
             result = rec.advance_frame(
                 p.state, index, targets, p.targets_previous,
-                trust_heights=problem is None and not is_overbright(overbright),
+                trust_heights=problem is None and not is_overbright(overbright)
+                and not is_noisy(snr),
             )
         if problem is not None:
             tqdm.write(f"torchfluid: warning: frame {index}: {problem}; previous targets held")
@@ -754,6 +776,13 @@ class ReconstructionRun:
         row["overbright_fraction"] = (
             None if fields.overbright is None else float(fields.overbright[k])
         )
+        row["signal_to_noise"] = snr
+        if _noisy(row) and not any(_noisy(r) for r in p.log.rows):
+            tqdm.write(
+                f"torchfluid: warning: frame {index}: its brightness varies by only "
+                f"{row['signal_to_noise']:.1f} times its sensor noise (below "
+                f"{NOISY_SIGNAL_TO_NOISE:g}); later frames are counted in summary.noisy_frames"
+            )
         if _overbright(row) and not any(_overbright(r) for r in p.log.rows):
             tqdm.write(
                 f"torchfluid: warning: frame {index}: {100 * row['overbright_fraction']:.1f} % of "

@@ -25,7 +25,7 @@ from torchfluid.guidance.fluid import FluidBlock, block_from_config, make_solver
 from torchfluid.guidance.forces import GuidanceForces, GuidanceWeights, guidance_acceleration
 from torchfluid.guidance.schedule import FrameSchedule
 from torchfluid.guidance.targets import TargetParticles, make_targets, target_grid
-from torchfluid.heightfield.stage import build_stage
+from torchfluid.heightfield.stage import build_stage, signal_to_noise
 from torchfluid.heightfield.two_scale import TwoScale
 from torchfluid.sph.neighbors import minimum_image, neighbor_pairs
 from torchfluid.sph.solver import StepStats, WCSPHSolver
@@ -76,6 +76,8 @@ class HeightFields:
     high: Tensor
     #: (T,) share of over-bright pixels per frame (the stage's image model), or None
     overbright: Tensor | None = None
+    #: (T,) brightness std over sensor noise per frame (:func:`signal_to_noise`), or None
+    signal_to_noise: Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -237,7 +239,10 @@ class Reconstructor:
         frames = frames.to(self.device)
         heights = self.stage(frames)
         parts = self.split(heights)
-        return HeightFields(heights, parts.low, parts.high, self.stage.overbright_fraction(frames))
+        return HeightFields(
+            heights, parts.low, parts.high, self.stage.overbright_fraction(frames),
+            signal_to_noise(frames),
+        )
 
     def targets(self, low: Tensor, low_previous: Tensor | None) -> TargetParticles:
         """Targets of a frame from its (1, H, W) low field (and the previous frame's)."""
