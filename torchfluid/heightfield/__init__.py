@@ -35,7 +35,9 @@ from torchfluid.heightfield.stage import (
     brightness_mode,
     build_stage,
     input_pixel_size,
+    noise_sigma,
     register_stage,
+    signal_to_noise,
     stage_warnings,
     to_reflectance,
 )
@@ -66,6 +68,8 @@ __all__ = [
     "register_arch",
     "register_stage",
     "save_learned_checkpoint",
+    "noise_sigma",
+    "signal_to_noise",
     "stage_warnings",
     "to_reflectance",
     "tsai_shah",

@@ -32,7 +32,9 @@ from torchfluid.heightfield.evaluate import fit_heights
 from torchfluid.heightfield.stage import (
     build_stage,
     input_pixel_size,
+    is_noisy,
     is_overbright,
+    signal_to_noise,
     stage_warnings,
 )
 from torchfluid.heightfield.two_scale import TwoScale
@@ -151,6 +153,7 @@ def run_heights(cfg: Config, out: str | Path | None = None) -> Path:
                 heights = stage(frames)
                 parts = split(heights)
                 overbright = stage.overbright_fraction(frames)
+                snr = signal_to_noise(frames)
             if device.type == "cuda":
                 torch.cuda.synchronize(device)
             dt = time.perf_counter() - t0
@@ -166,7 +169,8 @@ def run_heights(cfg: Config, out: str | Path | None = None) -> Path:
             for k in range(n):
                 step = frame + k
                 row = {"frame": step, "height_rmse": None, "height_corr": None,
-                       "overbright_fraction": None if overbright is None else float(overbright[k])}
+                       "overbright_fraction": None if overbright is None else float(overbright[k]),
+                       "signal_to_noise": float(snr[k])}
                 if fit is not None:
                     row["height_rmse"] = float(fit.rmse[k])
                     row["height_corr"] = float(fit.corr[k])
@@ -200,6 +204,7 @@ def run_heights(cfg: Config, out: str | Path | None = None) -> Path:
         "height_rmse_mean": float(np.mean(rmse)) if rmse else None,
         "height_corr_mean": float(np.mean(corr)) if corr else None,
         "overbright_frames": sum(1 for r in frames_meta if is_overbright(r["overbright_fraction"])),
+        "noisy_frames": sum(1 for r in frames_meta if is_noisy(r["signal_to_noise"])),
         "warnings": warnings,
     }
     write_json(run_dir / "metrics.json", {"summary": summary, "frames": frames_meta})
