@@ -14,10 +14,13 @@ this is a feature of torchfluid), and prints the summary's error figures:
   --kinematic-vz        V_g,z = dh/dt + u . grad h instead of dh/dt
   --tilt SLOPE          release the tank from a surface tilted by SLOPE instead of shaking it
 
+The session-4 rows of docs/BENCHMARKS.md predate the interior flow guidance: add
+`guidance.w_flow=0` to reproduce them.
+
 Example (the row "told the shake, exact heights, traction only"):
 
     python scripts/dev/tank_oracles.py /tmp/run --tell-shake --exact-heights nosplit \
-        --set fluid.spacing=0.03 guidance.w_m=0
+        --set fluid.spacing=0.03 guidance.w_m=0 guidance.w_flow=0
 """
 
 from __future__ import annotations
@@ -84,8 +87,8 @@ def height_feedback(kp: float) -> None:
     pipeline.Reconstructor.advance_frame = remember
     hook = pipeline.guidance_hook
 
-    def with_feedback(targets, weights, solver, pairs, record):
-        external = hook(targets, weights, solver, pairs, record)
+    def with_feedback(targets, weights, solver, pairs, record, *rest):
+        external = hook(targets, weights, solver, pairs, record, *rest)
 
         def accel(state, densities):
             a = external(state, densities).clone()
