@@ -145,7 +145,7 @@ def test_tensorboard_tags(straight):
     start = plugin_data_pb2.HParamsPluginData.FromString(
         hparams["_hparams_/session_start_info"]
     ).session_start_info
-    assert {"stage", "spacing", "w_a", "w_m", "dt"} <= set(start.hparams)
+    assert {"stage", "spacing", "w_a", "w_m", "w_flow", "dt"} <= set(start.hparams)
     assert "hparam/surface_rmse_mean" in tags["scalars"]
 
 

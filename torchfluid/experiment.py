@@ -526,6 +526,7 @@ def _hparams(cfg: Config, rec: Reconstructor) -> dict[str, Any]:
         "depth": rec.block.depth,
         "w_a": cfg.guidance.w_a,
         "w_m": cfg.guidance.w_m,
+        "w_flow": cfg.guidance.w_flow,
         "dt": rec.schedule.dt,
         "steps_per_frame": rec.schedule.steps_per_frame,
         "light_slant_deg": cfg.light.slant_deg,
