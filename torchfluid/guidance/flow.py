@@ -110,6 +110,8 @@ class FlowField:
         """(N, 3) flow velocity at (N, 3) positions: bilinear across, linear between levels.
 
         Above the still surface the surface level holds, below the floor the floor level.
+        Across, the border columns hold beyond the outermost column centres (on periodic open
+        water they should wrap; within half a column of the seam the difference is left).
         """
         n_levels, _, h, w = self.levels.shape
         cx, cy = self.cell
