@@ -774,9 +774,7 @@ class ReconstructionRun:
         row.update(image_metrics(None if view is None else view.comparison))
         row["seconds"] = hf_seconds + sim_seconds
         row["frame_problem"] = problem
-        row["overbright_fraction"] = (
-            None if fields.overbright is None else float(fields.overbright[k])
-        )
+        row["overbright_fraction"] = overbright
         row["signal_to_noise"] = snr
         if _noisy(row) and not any(_noisy(r) for r in p.log.rows):
             tqdm.write(

@@ -129,9 +129,6 @@ def kinematic_vz() -> None:
 
 
 def tilt(slope: float) -> None:
-    from torchfluid.scenes.grid import pixel_grid
-    from torchfluid.surface import surface_height
-
     def simulate(self):
         if self._positions is not None:
             return
@@ -146,20 +143,7 @@ def tilt(slope: float) -> None:
 
         tilted = settle(solver, solver.initial_state(self._initial), cfg.guidance, pull=sideways,
                         seconds=2.0)
-        state = solver.initial_state(tilted.positions)
-        X, Y = pixel_grid(*self.shape, self.pixel_size, dtype=torch.float32)
-        pixels = torch.stack([X.reshape(-1), Y.reshape(-1)], dim=1)
-        volumes = torch.full((state.n,), b.volume)
-        positions, heights = [], []
-        for k in range(self.frames):
-            if k > 0:
-                state, _ = solver.advance(state, 1.0 / self.fps)
-            positions.append(state.positions.clone())
-            z = surface_height(state.positions, volumes, pixels, b.h,
-                               (b.floor + 0.25 * b.depth, b.box.hi[2]), 0.25 * b.spacing,
-                               box=solver.box)
-            heights.append((z - b.rest_level).view(1, *self.shape))
-        self._positions, self._heights = torch.stack(positions), torch.stack(heights)
+        self._record(solver, solver.initial_state(tilted.positions), None)
 
     sph_tank.SphTankScene._simulate = simulate
 

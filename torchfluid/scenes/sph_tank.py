@@ -81,15 +81,19 @@ class SphTankScene(Scene):
         settled = settle(solver, solver.initial_state(b.lattice()), cfg.guidance)
         self._initial = settled.positions.clone()
         # At rest, exactly the state a reconstruction starts from (positions only).
-        state = solver.initial_state(self._initial)
+        self._record(solver, solver.initial_state(self._initial), self._shake)
 
+    def _record(self, solver, state: FluidState, push) -> None:
+        """Simulate ``self.frames`` frames from ``state`` under the external acceleration
+        ``push`` (or None), keeping each frame's particles and its surface over the pixels."""
+        b = self.block
         X, Y = pixel_grid(*self.shape, self.pixel_size, dtype=torch.float32)
         pixels = torch.stack([X.reshape(-1), Y.reshape(-1)], dim=1)
         volumes = torch.full((state.n,), b.volume)
         positions, heights = [], []
         for k in range(self.frames):
             if k > 0:
-                state, _ = solver.advance(state, 1.0 / self.fps, external_acceleration=self._shake)
+                state, _ = solver.advance(state, 1.0 / self.fps, external_acceleration=push)
             positions.append(state.positions.clone())
             z = surface_height(
                 state.positions, volumes, pixels, b.h, (b.floor + 0.25 * b.depth, b.box.hi[2]),
