@@ -89,6 +89,25 @@ def test_sample_interpolates_between_levels_and_clamps_outside():
     assert v[:, :2].abs().max() < 1e-6
 
 
+def test_sample_wraps_across_the_seam_of_open_water():
+    """Periodic water is continuous across the patch edge: at the seam the flow is the mean of
+    the two border columns (bilinear between their centres), the same at x = 0 and x = L. A
+    walled tank holds its border column there instead."""
+    gap = torch.tensor([0.0, 0.0, 0.0, 0.01])  # one column of four rises
+    kwargs = dict(shape=(1, 4), cell=(0.25, 1.0), floor=-0.5, depth=0.5, frame_interval=0.04)
+    open_water = deadbeat_flow(gap, torch.zeros(4), walls=False, **kwargs)
+    tank = deadbeat_flow(gap, torch.zeros(4), walls=True, **kwargs)
+    seam = torch.tensor([[0.0, 0.5, 0.0], [1.0, 0.5, 0.0], [0.125, 0.5, 0.0], [0.875, 0.5, 0.0]])
+    w = open_water.sample(seam)[:, 2]
+    first, last = w[2].item(), w[3].item()  # at the border column centres
+    assert w[0].item() == pytest.approx(0.5 * (first + last), rel=1e-5)
+    assert w[1].item() == pytest.approx(w[0].item(), rel=1e-5)
+    assert last > 0.1 > abs(first)  # the rising column, and one the seam keeps apart
+    w_tank = tank.sample(seam)[:, 2]
+    assert w_tank[0].item() == pytest.approx(w_tank[2].item(), rel=1e-6)  # border column holds
+    assert w_tank[1].item() == pytest.approx(w_tank[3].item(), rel=1e-6)
+
+
 def test_deadbeat_rise_rate_closes_the_gap_in_one_interval():
     """Where the surface lies below its target the flow rises at gap / T, and sinks above it."""
     gap = torch.tensor([0.01, -0.01, 0.01, -0.01])  # a checkerboard over a 2 x 2 column grid

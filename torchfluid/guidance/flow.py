@@ -26,6 +26,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from torchfluid.scenes.grid import sample_grid
@@ -99,25 +100,33 @@ class FlowField:
             ((j + 1/2) cell_x, (i + 1/2) cell_y)).
         floor: z of the floor.
         depth: still-water depth, metres.
+        periodic: open water that wraps across the patch edges (False: a walled tank).
     """
 
     levels: Tensor
     cell: tuple[float, float]
     floor: float
     depth: float
+    periodic: bool = False
 
     def sample(self, positions: Tensor) -> Tensor:
         """(N, 3) flow velocity at (N, 3) positions: bilinear across, linear between levels.
 
         Above the still surface the surface level holds, below the floor the floor level.
-        Across, the border columns hold beyond the outermost column centres (on periodic open
-        water they should wrap; within half a column of the seam the difference is left).
+        Across, beyond the outermost column centres, periodic open water interpolates with the
+        columns on the far side of the seam (positions are wrapped into the patch); in a walled
+        tank the border columns hold.
         """
         n_levels, _, h, w = self.levels.shape
         cx, cy = self.cell
-        x, y = positions[:, 0] * (cy / cx), positions[:, 1]  # sample_grid takes one pixel size
-        flat = self.levels.reshape(n_levels * 3, 1, h, w).to(positions.dtype)
-        values = sample_grid(flat, x, y, cy).view(n_levels, 3, -1)
+        levels = self.levels.to(positions.dtype)
+        x, y = positions[:, 0], positions[:, 1]
+        if self.periodic:  # one wrapped column on every side, the patch shifted by one cell
+            levels = F.pad(levels, (1, 1, 1, 1), mode="circular")
+            x, y, h, w = x + cx, y + cy, h + 2, w + 2
+        flat = levels.reshape(n_levels * 3, 1, h, w)
+        # sample_grid takes one pixel size: x in units of cy
+        values = sample_grid(flat, x * (cy / cx), y, cy).view(n_levels, 3, -1)
         depth_below = (self.floor + self.depth - positions[:, 2]).clamp(0.0, self.depth)
         f = depth_below / self.depth * (n_levels - 1)
         lower = f.floor().long().clamp(0, n_levels - 2)
@@ -157,7 +166,7 @@ def deadbeat_flow(
     rise = ((target_heights - surface) / frame_interval).view(1, 1, *shape)
     heights = [depth * (1 - k / (FLOW_LEVELS - 1)) for k in range(FLOW_LEVELS)]
     levels = potential_flow(rise, cell, depth, walls, heights)[0]
-    return FlowField(levels, cell, floor, depth)
+    return FlowField(levels, cell, floor, depth, periodic=not walls)
 
 
 def flow_acceleration(
