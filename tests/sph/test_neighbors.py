@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import pytest
 import torch
 from hypothesis import HealthCheck, given, settings
@@ -240,3 +242,60 @@ def test_narrowed_windows_keep_every_pair_on_faces_and_far_from_the_origin(dim, 
             bi, bj = brute_force_pairs(x, source, radius, box=box)
             order = torch.argsort(bi * (1 << 20) + bj)
             assert torch.equal(i, bi[order]) and torch.equal(j, bj[order])
+
+
+@pytest.mark.slow
+def test_compiled_verlet_list_is_the_eager_one():
+    """The compiled build on CPU (hit words, then a fill of every slot) gives bitwise the rows of
+    the chunked eager search: static sources and the list's own set, periodic axes, lattice
+    points on cell faces, float32 far from the origin, self pairs excluded, overflow flagged."""
+    pytest.importorskip("torch._inductor")
+    g = torch.Generator().manual_seed(7)
+    radius = 0.1
+    lattice = torch.stack(
+        torch.meshgrid(*[torch.arange(0.0, 1.0, radius / 2)] * 3, indexing="ij"), -1
+    ).reshape(-1, 3)
+    cases = []
+    for offset in (0.0, 1000.0):
+        x = torch.cat([torch.rand((700, 3), generator=g), lattice]) + offset
+        walls = torch.rand((300, 3), generator=g) + offset
+        box = Box.make((offset,) * 3, (offset + 1.0,) * 3, (True, True, False))
+        cases += [
+            dict(positions=x, static_sources=walls, skin=0.02),
+            dict(positions=x, box=box, include_self=False, skin=0.0),
+            dict(positions=x, static_sources=walls, include_self=False, capacity=9,
+                 overflow="flag"),
+        ]
+    for case in cases:
+        eager = build_neighbor_list(radius=radius, **case)
+        with warnings.catch_warnings():
+            # a failed compilation (it falls back to the eager search) must not pass unnoticed
+            warnings.filterwarnings("error", message="torch.compile of", category=RuntimeWarning)
+            compiled = build_neighbor_list(radius=radius, compile=True, **case)
+        assert torch.equal(compiled.neighbors, eager.neighbors)
+        assert torch.equal(compiled.counts, eager.counts)
+        assert (compiled.capacity, compiled.overflowed) == (eager.capacity, eager.overflowed)
+
+
+def test_compiled_build_falls_back_to_the_eager_search(monkeypatch):
+    """Without a working compiler the compiled build warns once and searches eagerly: same list."""
+    from torchfluid.sph import _compile
+
+    def broken_compile(fn, **kwargs):
+        def run(*args, **kw):
+            raise RuntimeError("no C++ compiler")
+
+        return run
+
+    monkeypatch.setattr(torch, "compile", broken_compile)
+    monkeypatch.setattr(_compile, "_DISABLED", False)
+    monkeypatch.setattr(_compile, "_CACHE", {})
+    x = torch.rand((400, 3), generator=torch.Generator().manual_seed(4))
+    eager = build_neighbor_list(x, 0.15, skin=0.02)
+    with pytest.warns(RuntimeWarning, match="using the eager path"):
+        fallback = build_neighbor_list(x, 0.15, skin=0.02, compile=True)
+    assert torch.equal(fallback.neighbors, eager.neighbors)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the failure is remembered: no second warning
+        again = build_neighbor_list(x, 0.15, skin=0.02, compile=True)
+    assert torch.equal(again.neighbors, eager.neighbors)

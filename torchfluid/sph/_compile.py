@@ -23,17 +23,24 @@ def compile_available() -> bool:
     return not _DISABLED and hasattr(torch, "compile")
 
 
-class _Compiled:
-    """A function that runs compiled when it can and eagerly when it cannot."""
+class CompileUnavailable(RuntimeError):
+    """A function compiled with ``eager_fallback=False`` could not be compiled (or run compiled)."""
 
-    def __init__(self, fn: Callable[..., Any]) -> None:
+
+class _Compiled:
+    """A function that runs compiled when it can and eagerly (or not at all) when it cannot."""
+
+    def __init__(self, fn: Callable[..., Any], eager_fallback: bool = True) -> None:
         self.fn = fn
+        self.eager_fallback = eager_fallback
         self.compiled: Callable[..., Any] | None = None
         self.failed = False
         functools.update_wrapper(self, fn)
 
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
         if self.failed:
+            if not self.eager_fallback:
+                raise CompileUnavailable(f"{self.fn.__name__} could not be compiled")
             return self.fn(*args, **kwargs)
         if self.compiled is None:
             # Indices fed to these functions are built in range by construction (neighbor lists).
@@ -42,22 +49,31 @@ class _Compiled:
             )
         try:
             return self.compiled(*args, **kwargs)
-        except Exception as exc:  # noqa: BLE001 - any backend failure falls back to eager
+        except Exception as exc:  # noqa: BLE001 - any backend failure falls back
             self.failed = True
+            fallback = "running it eagerly" if self.eager_fallback else "using the eager path"
             warnings.warn(
                 f"torch.compile of {self.fn.__name__} failed ({type(exc).__name__}: "
-                f"{str(exc).splitlines()[0] if str(exc) else ''}); running it eagerly",
+                f"{str(exc).splitlines()[0] if str(exc) else ''}); {fallback}",
                 RuntimeWarning,
                 stacklevel=2,
             )
+            if not self.eager_fallback:
+                raise CompileUnavailable(f"{self.fn.__name__} could not be compiled") from exc
             return self.fn(*args, **kwargs)
 
 
-_CACHE: dict[Callable[..., Any], _Compiled] = {}
+_CACHE: dict[tuple[Callable[..., Any], bool], _Compiled] = {}
 
 
-def maybe_compile(fn: Callable[..., Any], enabled: bool) -> Callable[..., Any]:
+def maybe_compile(
+    fn: Callable[..., Any], enabled: bool, eager_fallback: bool = True
+) -> Callable[..., Any]:
     """``fn`` itself, or its compiled twin (shared per function) when ``enabled``.
+
+    With ``eager_fallback=False`` a failed compilation raises :class:`CompileUnavailable` (then and
+    at every later call) instead of running ``fn`` eagerly: for functions written for the compiler
+    that an eager run would make slow or memory-hungry, whose callers have another eager path.
 
     Example:
         >>> import torch
@@ -67,6 +83,7 @@ def maybe_compile(fn: Callable[..., Any], enabled: bool) -> Callable[..., Any]:
     """
     if not enabled or not compile_available():
         return fn
-    if fn not in _CACHE:
-        _CACHE[fn] = _Compiled(fn)
-    return _CACHE[fn]
+    key = (fn, eager_fallback)
+    if key not in _CACHE:
+        _CACHE[key] = _Compiled(fn, eager_fallback)
+    return _CACHE[key]

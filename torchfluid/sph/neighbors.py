@@ -11,6 +11,8 @@ Algorithm (one implementation for CPU and CUDA, 2D and 3D):
    2D). Candidates are generated in chunks of about ``chunk_size`` (memory stays bounded: 1 M
    particles in 3D fit comfortably in 24 GiB) and filtered by the exact test
    ``|x_i - x_j| < radius`` with the same floating-point arithmetic as :func:`brute_force_pairs`.
+   A compiled Verlet-list build on CPU reads each window's candidates as words of hit bits
+   instead and fills the rows from them (:func:`_fused_rows`): the same rows, bitwise.
 
 Two products:
 
@@ -37,13 +39,14 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
+from typing import Any
 
 import torch
 from torch import Tensor
 
-from torchfluid.sph._compile import maybe_compile
+from torchfluid.sph._compile import CompileUnavailable, compile_available, maybe_compile
 
 __all__ = [
     "Box",
@@ -286,21 +289,21 @@ def _keys(grid: _Grid, coords: Tensor) -> Tensor:
     return (coords * strides).sum(-1)
 
 
-def _window_offsets(grid: _Grid, dim: int) -> tuple[list[list[int]], list[list[int]]]:
-    """Per window: coordinate offsets of its first and last cell (they differ on one axis)."""
+def _window_offsets(grid: _Grid, dim: int) -> list[list[int]]:
+    """Per window: the coordinate offset of its first cell (its others follow along the
+    contiguous axis)."""
     c = grid.contiguous_axis
     other = [k for k in range(dim) if k != c]
-    ranges = [(-1, 1)] if not grid.periodic[c] else [(-1, -1), (0, 0), (1, 1)]
-    first, last = [], []
+    firsts = [-1] if not grid.periodic[c] else [-1, 0, 1]
+    offsets = []
     for combo in itertools.product((-1, 0, 1), repeat=len(other)):
-        for a, b in ranges:
-            lo_off, hi_off = [0] * dim, [0] * dim
+        for f in firsts:
+            off = [0] * dim
             for k, o in zip(other, combo, strict=True):
-                lo_off[k] = hi_off[k] = o
-            lo_off[c], hi_off[c] = a, b
-            first.append(lo_off)
-            last.append(hi_off)
-    return first, last
+                off[k] = o
+            off[c] = f
+            offsets.append(off)
+    return offsets
 
 
 class _CellTable:
@@ -325,69 +328,69 @@ class _CellTable:
         return start, end
 
 
-def _windows(
-    grid: _Grid,
-    table: _CellTable,
+def _window_keys(
     cq: Tensor,
     relq: Tensor,
     first: Tensor,
-    last: Tensor,
-    radius: float,
-    margin: float,
-) -> tuple[Tensor, Tensor]:
-    """Start and length (B, R) of the R candidate windows of queries with cell coords ``cq``.
+    n: Tensor,
+    strides: Tensor,
+    cell: Tensor,
+    reach2: Tensor,
+    margin: Tensor,
+    periodic: tuple[bool, ...],
+    contiguous: int,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Keys of the first and last cell (B, R) of the R candidate windows of queries with cell
+    coordinates ``cq`` (B, d), and whether each window holds any cell within reach.
 
     A window is a run of the 27 (9) neighbor cells that is contiguous in key order. It is
     narrowed by a conservative bound: the query's distance to the window's cells across the
-    other axes (from the query's position inside its own cell) must be below the radius, or the
-    window is empty; along an open contiguous axis only the cells within the remaining distance
-    ``sqrt(radius^2 - lateral^2)`` are read (usually 2 of the 3). The bound is widened by
-    ``margin`` (float rounding), so no pair within the radius is ever cut; the exact radius
-    test runs on what is left. A narrowed window is a sub-run of the full one, so the candidates
-    (and the pairs) keep their order.
+    other axes (from the query's position ``relq`` inside its own cell) must be below the radius,
+    or the window is empty; along an open contiguous axis only the cells within the remaining
+    distance ``sqrt(radius^2 - lateral^2)`` are read (usually 2 of the 3). The bound is widened by
+    ``margin`` (float rounding; ``reach2 = (radius + margin)^2``), so no pair within the radius is
+    ever cut; the exact radius test runs on what is left. A narrowed window is a sub-run of the
+    full one, so the candidates (and the pairs) keep their order.
+
+    A pure function of tensors (the grid's sizes, strides and cell lengths included), so that
+    ``torch.compile`` fuses it without recompiling when the grid changes.
     """
-    dim = cq.shape[1]
-    c = grid.contiguous_axis
-    span_c = not grid.periodic[c]  # the window spans 3 cells along the contiguous axis
+    c = contiguous
+    span_c = not periodic[c]  # the window spans 3 cells along the contiguous axis
     frac = relq - cq.double()  # (B, d) position inside the own cell, in cell units
     key = torch.zeros((cq.shape[0], first.shape[0]), dtype=torch.long, device=cq.device)
     valid = torch.ones(key.shape, dtype=torch.bool, device=cq.device)
     # smallest squared distance from the query to the window's cells across the axes the
     # window does not span (the faces of the query's own cell), shrunk by the margin
     gap2 = torch.zeros(key.shape, dtype=torch.float64, device=cq.device)
-    for k in range(dim):
+    for k in range(cq.shape[1]):
         if k == c and span_c:
             continue
-        off = first[:, k]  # == last[:, k] off the spanned axis
+        off = first[:, k]
         coord = cq[:, k : k + 1] + off
-        if grid.periodic[k]:
-            coord = torch.remainder(coord, grid.n[k])
+        if periodic[k]:
+            coord = torch.remainder(coord, n[k])
         else:
-            valid &= (coord >= 0) & (coord < grid.n[k])
-            coord = coord.clamp(min=0, max=grid.n[k] - 1)
-        key += coord * grid.strides[k]
-        if bool((off != 0).any()):
-            fk = frac[:, k : k + 1]
-            gap = torch.where(off > 0, 1.0 - fk, torch.where(off < 0, fk, torch.zeros_like(fk)))
-            gap = torch.clamp(gap * grid.cell[k] - margin, min=0.0)
-            gap2 += gap * gap
-    reach2 = (radius + margin) ** 2
-    valid &= gap2 < reach2
-    if span_c:
-        # cells along the contiguous axis within the remaining distance (of the 3)
-        ck = cq[:, c : c + 1]
-        dz = (torch.sqrt(torch.clamp(reach2 - gap2, min=0.0)) + margin) / grid.cell[c]
-        zq = relq[:, c : c + 1]
-        z_lo = torch.maximum(torch.floor(zq - dz).long(), (ck - 1).clamp(min=0))
-        z_hi = torch.minimum(torch.floor(zq + dz).long(), (ck + 1).clamp(max=grid.n[c] - 1))
-        valid &= z_hi >= z_lo
-        key_first = torch.where(valid, key + z_lo * grid.strides[c], 0)
-        key_last = torch.where(valid, key + z_hi * grid.strides[c], 0)
-    else:
-        key_first = key_last = key
-    start, end = table.range(key_first, key_last)
-    length = torch.where(valid, (end - start).clamp(min=0), torch.zeros_like(start))
-    return start, length
+            valid = valid & (coord >= 0) & (coord < n[k])
+            coord = torch.minimum(coord.clamp(min=0), n[k] - 1)
+        key = key + coord * strides[k]
+        fk = frac[:, k : k + 1]
+        gap = torch.where(off > 0, 1.0 - fk, torch.where(off < 0, fk, torch.zeros_like(fk)))
+        gap = torch.clamp(gap * cell[k] - margin, min=0.0)
+        gap2 = gap2 + gap * gap
+    valid = valid & (gap2 < reach2)
+    if not span_c:
+        return key, key, valid
+    # cells along the contiguous axis within the remaining distance (of the 3)
+    ck = cq[:, c : c + 1]
+    dz = (torch.sqrt(torch.clamp(reach2 - gap2, min=0.0)) + margin) / cell[c]
+    zq = relq[:, c : c + 1]
+    z_lo = torch.maximum(torch.floor(zq - dz).long(), (ck - 1).clamp(min=0))
+    z_hi = torch.minimum(torch.floor(zq + dz).long(), torch.minimum(ck + 1, n[c] - 1))
+    valid = valid & (z_hi >= z_lo)
+    key_first = torch.where(valid, key + z_lo * strides[c], 0)
+    key_last = torch.where(valid, key + z_hi * strides[c], 0)
+    return key_first, key_last, valid
 
 
 def _candidate_hits(
@@ -437,6 +440,103 @@ class _SortedPairs:
     s_order: Tensor  # sorted source position -> original source index
 
 
+@dataclass(frozen=True)
+class _SearchGrid:
+    """One search's grid with its sources and queries sorted by cell key (what the radius tests
+    read): ``*_order`` map sorted positions to original indices."""
+
+    grid: _Grid
+    table: _CellTable
+    q_order: Tensor
+    s_order: Tensor
+    cq: Tensor  # (Nq, d) cell coordinates of the sorted queries
+    relq: Tensor  # (Nq, d) float64 positions of the sorted queries in cell units
+    xq_t: Tensor  # (d, Nq) sorted query positions
+    xs_t: Tensor  # (d, Ns) sorted source positions
+    first: Tensor  # (R, d) cell offset of the first cell of each window
+    radius: float
+    margin: float  # float rounding allowance of the window bounds (not of the exact test)
+    period: Tensor
+    inv_period: Tensor
+    use_period: bool
+
+    def window_keys(self, b0: int, b1: int, fn: Callable[..., Any] = _window_keys) -> tuple:
+        """:func:`_window_keys` of the sorted queries ``b0:b1``."""
+        g, device = self.grid, self.cq.device
+        return fn(
+            self.cq[b0:b1],
+            self.relq[b0:b1],
+            self.first,
+            torch.tensor(g.n, device=device),
+            torch.tensor(g.strides, device=device),
+            torch.tensor(g.cell, device=device, dtype=torch.float64),
+            torch.tensor((self.radius + self.margin) ** 2, device=device, dtype=torch.float64),
+            torch.tensor(self.margin, device=device, dtype=torch.float64),
+            g.periodic,
+            g.contiguous_axis,
+        )
+
+    def windows(self, b0: int, b1: int, fn: Callable[..., Any] = _window_keys) -> tuple:
+        """Start (in sorted source order) and length (B, R) of the windows of queries b0:b1."""
+        key_first, key_last, valid = self.window_keys(b0, b1, fn)
+        start, end = self.table.range(key_first, key_last)
+        return start, torch.where(valid, (end - start).clamp(min=0), torch.zeros_like(start))
+
+
+def _search_grid(
+    query: Tensor,
+    source: Tensor | None,
+    radius: float,
+    box: Box | None,
+    queries_lead: bool = False,
+) -> _SearchGrid:
+    """Grid, cell table and cell-sorted copies of non-empty ``query`` and ``source`` sets.
+
+    ``queries_lead``: the sources begin with the queries (a Verlet list with static sources), so
+    the queries' cell order is the sources' restricted to them (no second sort).
+    """
+    device = query.device
+    same = source is None
+    src = query if same else source
+    grid = _make_grid([query] if same else [query, src], radius, box)
+    rel_s, cs = _cell_rel(grid, src)
+    ks_sorted, s_order = torch.sort(_keys(grid, cs), stable=True)
+    if same or queries_lead:
+        # a stable filter of a stable sort is the stable sort of the subset
+        q_order = s_order if same else s_order[s_order < query.shape[0]]
+        cq_sorted = cs.index_select(0, q_order)
+        relq_sorted = rel_s.index_select(0, q_order)
+    else:
+        q_order = torch.sort(_keys(grid, _cell_coords(grid, query)), stable=True)[1]
+        relq_sorted, cq_sorted = _cell_rel(grid, query.index_select(0, q_order))
+    eps = torch.finfo(query.dtype).eps
+    scale = max(float(query.abs().amax()), float(src.abs().amax()))
+    if box is not None:
+        scale = max(scale, *(abs(v) for v in box.lo + box.hi))
+    xs_t = src.index_select(0, s_order).t().contiguous()
+    use_period = box is not None and box.any_periodic
+    if use_period:
+        period, inv_period = box.period_tensors(device, query.dtype)
+    else:
+        period = inv_period = torch.zeros(query.shape[1], device=device, dtype=query.dtype)
+    return _SearchGrid(
+        grid=grid,
+        table=_CellTable(grid, ks_sorted),
+        q_order=q_order,
+        s_order=s_order,
+        cq=cq_sorted,
+        relq=relq_sorted,
+        xq_t=xs_t if same else query.index_select(0, q_order).t().contiguous(),
+        xs_t=xs_t,
+        first=torch.tensor(_window_offsets(grid, query.shape[1]), device=device),
+        radius=radius,
+        margin=1e-5 * radius + 64.0 * eps * scale,
+        period=period,
+        inv_period=inv_period,
+        use_period=use_period,
+    )
+
+
 def _search(
     query: Tensor,
     source: Tensor | None,
@@ -445,11 +545,13 @@ def _search(
     include_self: bool,
     chunk_size: int,
     compile: bool,
+    queries_lead: bool = False,
 ) -> _SortedPairs:
+    """All pairs within ``radius``: the windows' candidates, generated in chunks, filtered by the
+    exact radius test (``queries_lead``: as :func:`_search_grid`)."""
     device = query.device
     same = source is None
-    src = query if same else source
-    nq, ns = query.shape[0], src.shape[0]
+    nq, ns = query.shape[0], (query if same else source).shape[0]
     empty = torch.zeros(0, dtype=torch.long, device=device)
     if nq == 0 or ns == 0:
         return _SortedPairs(
@@ -459,39 +561,12 @@ def _search(
             torch.arange(nq, device=device),
             torch.arange(ns, device=device),
         )
-    grid = _make_grid([query] if same else [query, src], radius, box)
-    rel_s, cs = _cell_rel(grid, src)
-    ks = _keys(grid, cs)
-    ks_sorted, s_order = torch.sort(ks, stable=True)
-    if same:
-        cq_sorted, q_order = cs.index_select(0, s_order), s_order
-        relq_sorted = rel_s.index_select(0, s_order)
-    else:
-        kq = _keys(grid, _cell_coords(grid, query))
-        q_order = torch.sort(kq, stable=True)[1]
-        relq_sorted, cq_sorted = _cell_rel(grid, query.index_select(0, q_order))
-    table = _CellTable(grid, ks_sorted)
-    # float rounding allowance of the window bounds (the exact test below is not widened)
-    eps = torch.finfo(query.dtype).eps
-    scale = max(float(query.abs().amax()), float(src.abs().amax()))
-    if box is not None:
-        scale = max(scale, *(abs(v) for v in box.lo + box.hi))
-    margin = 1e-5 * radius + 64.0 * eps * scale
-    xs_t = src.index_select(0, s_order).t().contiguous()
-    xq_t = xs_t if same else query.index_select(0, q_order).t().contiguous()
-    first_l, last_l = _window_offsets(grid, query.shape[1])
-    first = torch.tensor(first_l, device=device, dtype=torch.long)
-    last = torch.tensor(last_l, device=device, dtype=torch.long)
-    n_win = first.shape[0]
-    use_period = box is not None and box.any_periodic
-    if use_period:
-        period, inv_period = box.period_tensors(device, query.dtype)
-    else:
-        period = inv_period = torch.zeros(query.shape[1], device=device, dtype=query.dtype)
+    sg = _search_grid(query, source, radius, box, queries_lead)
+    xq_t, xs_t, n_win = sg.xq_t, sg.xs_t, sg.first.shape[0]
     r2 = float(radius) ** 2
     # On CPU, inductor's gathers (a scalar loop per vector) made the compiled test slower than
     # eager index_select (64k block: 550-640 ms vs 450-470 ms per build), so it is compiled on
-    # accelerators only.
+    # accelerators only (on CPU the compiled Verlet list takes the fused path of _fused_rows).
     hit_fn = maybe_compile(_candidate_hits, compile and device.type != "cpu")
     exclude_self = same and not include_self
 
@@ -499,16 +574,7 @@ def _search(
     out_j: list[Tensor] = []
     for b0 in range(0, nq, _QUERY_BLOCK):
         b1 = min(nq, b0 + _QUERY_BLOCK)
-        start, length = _windows(
-            grid,
-            table,
-            cq_sorted[b0:b1],
-            relq_sorted[b0:b1],
-            first,
-            last,
-            radius,
-            margin,
-        )
+        start, length = sg.windows(b0, b1)
         start, length = start.reshape(-1), length.reshape(-1)
         window_query = torch.arange(b0, b1, device=device).repeat_interleave(n_win)
         ends = torch.cumsum(length, 0)
@@ -541,10 +607,10 @@ def _search(
                 base,
                 xq_t.index_select(1, wq),
                 xs_t,
-                period,
-                inv_period,
+                sg.period,
+                sg.inv_period,
                 r2,
-                use_period,
+                sg.use_period,
             )
             idx = torch.nonzero(hit).squeeze(1)
             rep_hit = rep.index_select(0, idx)
@@ -556,9 +622,176 @@ def _search(
             out_q.append(qs_hit)
             out_j.append(js_hit)
     qs = torch.cat(out_q) if out_q else empty
-    js = s_order.index_select(0, torch.cat(out_j)) if out_j else empty
+    js = sg.s_order.index_select(0, torch.cat(out_j)) if out_j else empty
     counts = torch.bincount(qs, minlength=nq)
-    return _SortedPairs(qs, js, counts, q_order, s_order)
+    return _SortedPairs(qs, js, counts, sg.q_order, sg.s_order)
+
+
+# --------------------------------------------------------------------------- fused Verlet rows
+
+# The compiled Verlet list on CPU (``compile=True``) takes another route to the same rows: the
+# CPU code of inductor makes gathers a scalar loop, so the chunked candidates above gain nothing
+# from it. Instead, each window's candidates are read as contiguous words of _WORD lanes (vector
+# loads) and a word's hits are summed into one float32 of bits; then every slot of the dense
+# (N, capacity) matrix finds its word (a count of the row's word offsets), its bit and its
+# source. The rows are bitwise those of the chunked search (a test checks it), about 3x faster on
+# the bench's 64k list (docs/BENCHMARKS.md). An eager run of these kernels would be slow, so a
+# failed compilation falls back to the chunked search.
+
+_WORD = 24  # candidates per hit word: float32 sums of distinct powers of two are exact to 2^24
+_FUSED_MAX_SOURCES = 1 << 24  # source indices pass through float32 words exactly below this
+
+
+def _hit_words(
+    xs_pad: Tensor,
+    xq_t: Tensor,
+    start: Tensor,
+    length: Tensor,
+    self_pos: Tensor,
+    lanes: Tensor,
+    period: Tensor,
+    inv_period: Tensor,
+    r2: Tensor,
+    use_period: bool,
+) -> Tensor:
+    """(Q, R, W) float32 hit words: bit b of word w of window r is the exact radius test of the
+    window's candidate ``_WORD * w + b`` (compiled).
+
+    ``xs_pad`` (d, Ns + W * _WORD) sorted source positions padded with inf, ``xq_t`` (d, Q)
+    sorted query positions, ``start``/``length`` (Q, R) the windows, ``self_pos`` (Q,) the sorted
+    source position that is the query itself (-1: none excluded), ``lanes`` (W, _WORD) the
+    candidate slots, ``r2`` the squared radius in the positions' dtype. The arithmetic is that of
+    :func:`_candidate_hits`.
+    """
+    slot = start[:, :, None, None] + lanes  # sorted source position of each lane
+    valid = (lanes < length[:, :, None, None]) & (slot != self_pos[:, None, None, None])
+    d2 = None
+    for k in range(xq_t.shape[0]):
+        # overlapping rows of the source coordinates: one contiguous vector load per word
+        rows = xs_pad[k].unfold(0, _WORD, 1)
+        dk = xq_t[k][:, None, None, None] - rows[start[:, :, None] + lanes[None, None, :, 0]]
+        if use_period:
+            dk = dk - period[k] * torch.round(dk * inv_period[k])
+        d2 = dk * dk if d2 is None else d2 + dk * dk
+    bits = torch.exp2((lanes - lanes[:, :1]).to(torch.float32))
+    return torch.where(valid & (d2 < r2), bits, 0.0).sum(-1)
+
+
+def _popcount(v: Tensor) -> Tensor:
+    """Set bits of each int32 (SWAR)."""
+    v = v - ((v >> 1) & 0x55555555)
+    v = (v & 0x33333333) + ((v >> 2) & 0x33333333)
+    v = (v + (v >> 4)) & 0x0F0F0F0F
+    return (v * 0x01010101) >> 24
+
+
+def _select_bit(m: Tensor, k: Tensor) -> Tensor:
+    """Position of the k-th (from 0) set bit of each int32 ``m`` below 2^24 (binary search)."""
+    pos = torch.zeros_like(m)
+    for width in (16, 8, 4, 2, 1):
+        low = m & ((1 << width) - 1)
+        c = _popcount(low)
+        go = k >= c
+        k = torch.where(go, k - c, k)
+        m = torch.where(go, m >> width, low)
+        pos = torch.where(go, pos + width, pos)
+    return pos
+
+
+def _word_table(words: Tensor, start: Tensor, rank: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Per original query row (``rank``: its sorted position): its words (N, R * W), their hit
+    counts (int32) and the sorted source position of each word's first lane (float32)."""
+    w = words.index_select(0, rank)
+    st = start.index_select(0, rank)
+    n, n_windows = st.shape
+    per_window = w.shape[1] // n_windows
+    first_lane = torch.arange(per_window, device=st.device) * _WORD
+    base = (st[:, :, None] + first_lane).reshape(n, n_windows * per_window).to(torch.float32)
+    return w, _popcount(w.to(torch.int32)), base
+
+
+def _fill_slots(
+    words: Tensor,
+    offsets: Tensor,
+    base: Tensor,
+    totals: Tensor,
+    s_order: Tensor,
+    n_source: int,
+    slots: Tensor,
+) -> Tensor:
+    """(N, C) rows: slot t holds the source of the (t - offset)-th hit of the last word whose
+    first hit is at or before t, or ``n_source`` past the row's hits (compiled).
+
+    Empty words share their offset with the next word, so "the last word" is the one that holds
+    slot t's hit. The offsets ascend along a row, so that word is found by counting the offsets
+    at or before t (one vector compare per word; aten's searchsorted took 4x longer).
+    """
+    at_or_before = None
+    for i in range(offsets.shape[1]):
+        le = (offsets[:, i : i + 1] <= slots).to(torch.int32)
+        at_or_before = le if at_or_before is None else at_or_before + le
+    assert at_or_before is not None
+    word = (at_or_before - 1).long()
+    k = slots - offsets.gather(1, word)
+    bit = _select_bit(words.gather(1, word).to(torch.int32), k)
+    pos = (base.gather(1, word).to(torch.int32) + bit).clamp(max=s_order.shape[0] - 1)
+    return torch.where(slots < totals[:, None], s_order[pos], n_source)
+
+
+@dataclass(frozen=True)
+class _FusedRows:
+    """The hits of every query row as words, in original row order, ready to fill the dense
+    matrix at any capacity."""
+
+    words: Tensor  # (N, R * W) float32 hit words, in window and lane order
+    offsets: Tensor  # (N, R * W) int32 slot of each word's first hit
+    base: Tensor  # (N, R * W) float32 sorted source position of each word's first lane
+    totals: Tensor  # (N,) int32 hits per row
+    s_order: Tensor  # (Ns,) int32 sorted source position -> original source index
+
+    def fill(self, capacity: int, n_source: int) -> Tensor:
+        """(N, capacity) int32 rows padded with ``n_source`` (truncated past ``capacity``)."""
+        slots = torch.arange(capacity, device=self.offsets.device, dtype=torch.int32)
+        fill = maybe_compile(_fill_slots, True, eager_fallback=False)
+        return fill(
+            self.words, self.offsets, self.base, self.totals, self.s_order, n_source, slots
+        )
+
+
+def _fused_rows(
+    positions: Tensor, sources: Tensor | None, radius: float, box: Box | None, include_self: bool
+) -> _FusedRows | None:
+    """The compiled search of a Verlet list's rows (sources: None = the positions themselves);
+    None where it does not apply (a sparse grid, too many sources).
+
+    Raises:
+        CompileUnavailable: a kernel could not be compiled (the caller searches eagerly).
+    """
+    sg = _search_grid(positions, sources, radius, box, queries_lead=sources is not None)
+    n_source = sg.xs_t.shape[1]
+    if not sg.table.dense or n_source >= _FUSED_MAX_SOURCES:
+        return None
+    device, dtype = positions.device, positions.dtype
+    start, length = sg.windows(0, positions.shape[0], maybe_compile(_window_keys, True, False))
+    n_words = max(1, -(-int(length.max()) // _WORD))
+    lanes = torch.arange(n_words * _WORD, device=device).view(n_words, _WORD)
+    pad = torch.full((sg.xs_t.shape[0], n_words * _WORD), math.inf, device=device, dtype=dtype)
+    if include_self:
+        self_pos = torch.full_like(sg.q_order, -1)
+    else:  # query i is source i
+        s_rank = torch.empty_like(sg.s_order)
+        s_rank[sg.s_order] = torch.arange(n_source, device=device)
+        self_pos = s_rank.index_select(0, sg.q_order)
+    words = maybe_compile(_hit_words, True, eager_fallback=False)(
+        torch.cat([sg.xs_t, pad], 1), sg.xq_t, start, length, self_pos, lanes, sg.period,
+        sg.inv_period, torch.tensor(radius * radius, device=device, dtype=dtype), sg.use_period,
+    ).reshape(start.shape[0], -1)
+    rank = torch.empty_like(sg.q_order)
+    rank[sg.q_order] = torch.arange(sg.q_order.shape[0], device=device)
+    w, counts, base = maybe_compile(_word_table, True, eager_fallback=False)(words, start, rank)
+    offsets = torch.cumsum(counts, 1, dtype=torch.int32) - counts
+    totals = offsets[:, -1] + counts[:, -1]
+    return _FusedRows(w, offsets, base, totals, sg.s_order.to(torch.int32))
 
 
 # --------------------------------------------------------------------------- pair lists
@@ -818,7 +1051,8 @@ def build_neighbor_list(
             counted in ``capacity_growths``), ``"raise"`` (:class:`NeighborListOverflow`) or
             ``"flag"`` (truncate, set ``overflowed``; consumers must check it).
         chunk_size: candidates per chunk of the search.
-        compile: run the radius test through ``torch.compile`` (CUDA only, as above).
+        compile: search through ``torch.compile``: the radius test on CUDA, the fused build of
+            the rows on CPU (same list; falls back to the eager search if compilation fails).
 
     Example:
         >>> x = torch.tensor([[0.0, 0.0], [0.1, 0.0], [0.5, 0.0]])
@@ -872,18 +1106,30 @@ def _build(
     growths: int,
 ) -> NeighborList:
     n = positions.shape[0]
-    if static_sources is None or static_sources.shape[0] == 0:
-        sp = _search(positions, None, radius + skin, box, include_self, chunk_size, compile)
-        n_source = n
+    device = positions.device
+    has_static = static_sources is not None and static_sources.shape[0] > 0
+    sources = torch.cat([positions, static_sources.to(positions.dtype)]) if has_static else None
+    n_source = n + (static_sources.shape[0] if has_static else 0)
+    fused = None
+    if compile and compile_available() and device.type == "cpu" and n > 0:
+        try:
+            fused = _fused_rows(positions, sources, radius + skin, box, include_self)
+        except CompileUnavailable:
+            fused = None
+    if fused is not None:
+        counts = fused.totals.long()
     else:
-        sources = torch.cat([positions, static_sources.to(positions.dtype)])
-        sp = _search(positions, sources, radius + skin, box, True, chunk_size, compile)
-        if not include_self:
+        sp = _search(
+            positions, sources, radius + skin, box, include_self or has_static, chunk_size,
+            compile, queries_lead=has_static,
+        )
+        if has_static and not include_self:
             keep = sp.q_order.index_select(0, sp.qs) != sp.js
             qs, js = sp.qs[keep], sp.js[keep]
             sp = replace(sp, qs=qs, js=js, counts=torch.bincount(qs, minlength=n))
-        n_source = sources.shape[0]
-    max_count = int(sp.counts.max()) if n > 0 else 0
+        counts = torch.zeros(n, dtype=torch.long, device=device)
+        counts[sp.q_order] = sp.counts
+    max_count = int(counts.max()) if n > 0 else 0
     needed = max(1, math.ceil(capacity_factor * max_count))
     overflowed = False
     if capacity is None:
@@ -899,16 +1145,17 @@ def _build(
         else:
             overflowed = True
     index_dtype = torch.int32 if n_source < 2**31 - 1 else torch.long
-    neighbors = torch.full((n, capacity), n_source, dtype=index_dtype, device=positions.device)
-    counts = torch.zeros(n, dtype=torch.long, device=positions.device)
-    if sp.qs.numel() > 0:
-        rows, slot = _slots(sp)
-        cols = sp.js
-        if overflowed:
-            keep = slot < capacity
-            rows, slot, cols = rows[keep], slot[keep], cols[keep]
-        neighbors.view(-1).index_put_((rows * capacity + slot,), cols.to(index_dtype))
-        counts[sp.q_order] = sp.counts
+    if fused is not None:
+        neighbors = fused.fill(capacity, n_source)
+    else:
+        neighbors = torch.full((n, capacity), n_source, dtype=index_dtype, device=device)
+        if sp.qs.numel() > 0:
+            rows, slot = _slots(sp)
+            cols = sp.js
+            if overflowed:
+                keep = slot < capacity
+                rows, slot, cols = rows[keep], slot[keep], cols[keep]
+            neighbors.view(-1).index_put_((rows * capacity + slot,), cols.to(index_dtype))
     return NeighborList(
         neighbors=neighbors,
         counts=counts,
