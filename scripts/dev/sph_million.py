@@ -1,10 +1,14 @@
 #!/usr/bin/env python
-"""A million particles in 3D: set-up, rebuild and step times and the peak memory (eager).
+"""A million particles in 3D: set-up, rebuild and step times and the peak memory.
 
-    python scripts/dev/sph_million.py      # the 128 x 128 x 64 `bench sph` block, 2 threads
+    python scripts/dev/sph_million.py [--compiled]  # the 128 x 128 x 64 bench block, 2 threads
+
+Eager by default; ``--compiled`` runs with ``sph.compile`` (the first rebuild includes compiling,
+so a second one is timed too).
 """
 
 import resource
+import sys
 import time
 
 import torch
@@ -19,13 +23,18 @@ def peak_gib() -> float:
 def main() -> None:
     torch.set_num_threads(2)
     t = time.perf_counter()
-    solver, state = _block_solver((128, 128, 64), torch.device("cpu"), compile=False)
+    compiled = "--compiled" in sys.argv
+    solver, state = _block_solver((128, 128, 64), torch.device("cpu"), compile=compiled)
     print(f"{state.n} fluid + {solver.n_boundary} boundary particles, set-up "
           f"{time.perf_counter() - t:.1f} s, peak {peak_gib():.2f} GiB")
     t = time.perf_counter()
     nl = solver.build_neighbors(state.positions)
     print(f"rebuild {time.perf_counter() - t:.2f} s, {nl.n_pairs} pairs, width {nl.max_count}, "
           f"peak {peak_gib():.2f} GiB")
+    if compiled:
+        t = time.perf_counter()
+        nl = solver.build_neighbors(state.positions)
+        print(f"second rebuild {time.perf_counter() - t:.2f} s, peak {peak_gib():.2f} GiB")
     for _ in range(2):
         t = time.perf_counter()
         state, stats = solver.step(state)
