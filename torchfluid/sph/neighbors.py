@@ -784,7 +784,7 @@ def _fused_rows(
         self_pos = s_rank.index_select(0, sg.q_order)
     words = maybe_compile(_hit_words, True, eager_fallback=False)(
         torch.cat([sg.xs_t, pad], 1), sg.xq_t, start, length, self_pos, lanes, sg.period,
-        sg.inv_period, torch.tensor(radius * radius, device=device, dtype=dtype), sg.use_period,
+        sg.inv_period, torch.tensor(float(radius) ** 2, device=device, dtype=dtype), sg.use_period,
     ).reshape(start.shape[0], -1)
     rank = torch.empty_like(sg.q_order)
     rank[sg.q_order] = torch.arange(sg.q_order.shape[0], device=device)
