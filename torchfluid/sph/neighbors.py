@@ -460,10 +460,13 @@ class _SearchGrid:
     inv_period: Tensor
     use_period: bool
 
-    def window_keys(self, b0: int, b1: int, fn: Callable[..., Any] = _window_keys) -> tuple:
-        """:func:`_window_keys` of the sorted queries ``b0:b1``."""
+    def windows(
+        self, b0: int, b1: int, keys: Callable[..., Any] = _window_keys
+    ) -> tuple[Tensor, Tensor]:
+        """Start (in sorted source order) and length (B, R) of the windows of the sorted queries
+        ``b0:b1``; ``keys`` is :func:`_window_keys` or its compiled twin."""
         g, device = self.grid, self.cq.device
-        return fn(
+        key_first, key_last, valid = keys(
             self.cq[b0:b1],
             self.relq[b0:b1],
             self.first,
@@ -475,12 +478,15 @@ class _SearchGrid:
             g.periodic,
             g.contiguous_axis,
         )
-
-    def windows(self, b0: int, b1: int, fn: Callable[..., Any] = _window_keys) -> tuple:
-        """Start (in sorted source order) and length (B, R) of the windows of queries b0:b1."""
-        key_first, key_last, valid = self.window_keys(b0, b1, fn)
         start, end = self.table.range(key_first, key_last)
         return start, torch.where(valid, (end - start).clamp(min=0), torch.zeros_like(start))
+
+
+def _inverse_permutation(order: Tensor) -> Tensor:
+    """``inv`` with ``inv[order[k]] = k``."""
+    inv = torch.empty_like(order)
+    inv[order] = torch.arange(order.shape[0], device=order.device)
+    return inv
 
 
 def _search_grid(
@@ -498,10 +504,11 @@ def _search_grid(
     device = query.device
     same = source is None
     src = query if same else source
-    grid = _make_grid([query] if same else [query, src], radius, box)
+    holds_queries = same or queries_lead  # the sources' extent and scale cover the queries
+    grid = _make_grid([src] if holds_queries else [query, src], radius, box)
     rel_s, cs = _cell_rel(grid, src)
     ks_sorted, s_order = torch.sort(_keys(grid, cs), stable=True)
-    if same or queries_lead:
+    if holds_queries:
         # a stable filter of a stable sort is the stable sort of the subset
         q_order = s_order if same else s_order[s_order < query.shape[0]]
         cq_sorted = cs.index_select(0, q_order)
@@ -510,7 +517,9 @@ def _search_grid(
         q_order = torch.sort(_keys(grid, _cell_coords(grid, query)), stable=True)[1]
         relq_sorted, cq_sorted = _cell_rel(grid, query.index_select(0, q_order))
     eps = torch.finfo(query.dtype).eps
-    scale = max(float(query.abs().amax()), float(src.abs().amax()))
+    scale = float(src.abs().amax())
+    if not holds_queries:
+        scale = max(scale, float(query.abs().amax()))
     if box is not None:
         scale = max(scale, *(abs(v) for v in box.lo + box.hi))
     xs_t = src.index_select(0, s_order).t().contiguous()
@@ -772,22 +781,20 @@ def _fused_rows(
     if not sg.table.dense or n_source >= _FUSED_MAX_SOURCES:
         return None
     device, dtype = positions.device, positions.dtype
-    start, length = sg.windows(0, positions.shape[0], maybe_compile(_window_keys, True, False))
+    keys = maybe_compile(_window_keys, True, eager_fallback=False)
+    start, length = sg.windows(0, positions.shape[0], keys)
     n_words = max(1, -(-int(length.max()) // _WORD))
     lanes = torch.arange(n_words * _WORD, device=device).view(n_words, _WORD)
     pad = torch.full((sg.xs_t.shape[0], n_words * _WORD), math.inf, device=device, dtype=dtype)
     if include_self:
         self_pos = torch.full_like(sg.q_order, -1)
     else:  # query i is source i
-        s_rank = torch.empty_like(sg.s_order)
-        s_rank[sg.s_order] = torch.arange(n_source, device=device)
-        self_pos = s_rank.index_select(0, sg.q_order)
+        self_pos = _inverse_permutation(sg.s_order).index_select(0, sg.q_order)
     words = maybe_compile(_hit_words, True, eager_fallback=False)(
         torch.cat([sg.xs_t, pad], 1), sg.xq_t, start, length, self_pos, lanes, sg.period,
         sg.inv_period, torch.tensor(float(radius) ** 2, device=device, dtype=dtype), sg.use_period,
     ).reshape(start.shape[0], -1)
-    rank = torch.empty_like(sg.q_order)
-    rank[sg.q_order] = torch.arange(sg.q_order.shape[0], device=device)
+    rank = _inverse_permutation(sg.q_order)
     w, counts, base = maybe_compile(_word_table, True, eager_fallback=False)(words, start, rank)
     offsets = torch.cumsum(counts, 1, dtype=torch.int32) - counts
     totals = offsets[:, -1] + counts[:, -1]
