@@ -644,8 +644,8 @@ def _search(
 # loads) and a word's hits are summed into one float32 of bits; then every slot of the dense
 # (N, capacity) matrix finds its word (a count of the row's word offsets), its bit and its
 # source. The rows are bitwise those of the chunked search (a test checks it); on the bench's 64k
-# list it is 2.5x (one thread) to 4.4x (two) faster (docs/BENCHMARKS.md). An eager run of these
-# kernels would be slow, so a failed compilation falls back to the chunked search.
+# list it is 2.5-3.4x (one thread) to 3.8-4.6x (two) faster (docs/BENCHMARKS.md). An eager run
+# of these kernels would be slow, so a failed compilation falls back to the chunked search.
 
 _WORD = 24  # candidates per hit word: float32 sums of distinct powers of two are exact to 2^24
 _FUSED_MAX_SOURCES = 1 << 24  # source indices pass through float32 words exactly below this
