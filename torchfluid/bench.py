@@ -9,20 +9,32 @@ paper's Table 1, with the config's guidance and the paper's, and the ground trut
 reproducibility (its rerun from jittered initial particles).
 
 ``learned`` runs the Quickstart, the tank's Table 1 and the failure cases with the learned
-height-field stage beside ``pentland``. All run the real configs; ``--quick`` shrinks frames and
-resolution for a smoke test.
+height-field stage beside ``pentland``. ``compile`` runs the Quickstart eagerly, compiled with an
+empty compile cache and compiled again with the cache that run filled, each in its own process,
+and derives what compiling costs and saves (the constants of ``sph.compile: auto``). All run the
+real configs; ``--quick`` shrinks frames and resolution for a smoke test.
 """
 
 from __future__ import annotations
 
+import os
+import statistics
+import subprocess
+import sys
 import tempfile
+import time
 from pathlib import Path
 
 import torch
 
 from torchfluid.checks import benchmark, machine
 from torchfluid.config import load_config
-from torchfluid.runtime import read_json
+from torchfluid.errors import UserError
+from torchfluid.runtime import (
+    COMPILE_SAVING_PER_PARTICLE_STEP,
+    COMPILE_SECONDS,
+    read_json,
+)
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 ANALYTIC_SCENES = ("gentle_waves", "slight_waves", "fountain", "surge")
@@ -230,3 +242,72 @@ def bench_learned(quick: bool, device: torch.device) -> dict:
             })
     return {"machine": machine(), "device": str(device), "quickstart": quickstart,
             "tank": tank, "failures": failures}
+
+
+def compile_figures(eager: dict, compiled: dict, steps_per_frame: int) -> dict:
+    """What compiling cost and saved, from an eager and a compiled run of the same input (each a
+    dict of ``wall_s``, ``frame_s``: the median frame's guided seconds, ``frames`` and
+    ``particles``): the saving per particle-step of the steady frames, and the compile cost, the
+    compiled run's extra wall time over the eager one plus what its steady steps saved.
+
+    Example:
+        >>> e = {"wall_s": 60.0, "frame_s": 1.6, "frames": 25, "particles": 1_600}
+        >>> c = {"wall_s": 80.0, "frame_s": 1.2, "frames": 25, "particles": 1_600}
+        >>> f = compile_figures(e, c, steps_per_frame=40)
+        >>> round(f["compile_seconds"], 1), round(f["saving_per_particle_step"] * 1e6, 2)
+        (30.0, 6.25)
+    """
+    saved_per_frame = eager["frame_s"] - compiled["frame_s"]
+    extra_wall = compiled["wall_s"] - eager["wall_s"]
+    return {
+        "saving_per_particle_step": saved_per_frame / (steps_per_frame * eager["particles"]),
+        "compile_seconds": extra_wall + compiled["frames"] * saved_per_frame,
+    }
+
+
+def _reconstruct_process(overrides: list[str], cache: Path, out: Path) -> dict:
+    """The Quickstart in a fresh process (compiled kernels live per process) with its compile
+    cache in ``cache``, on one thread: wall seconds and the figures of its metrics.json."""
+    env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": str(cache), "OMP_NUM_THREADS": "1"}
+    command = [sys.executable, "-m", "torchfluid.cli", "reconstruct",
+               str(CONFIGS / "gentle_waves.yaml"), "--out", str(out)]
+    for item in ["output.render_video=false", "output.image_every=0", "output.points_every=0",
+                 "output.particles=false", "output.meshes=false", *overrides]:
+        command += ["--set", item]
+    start = time.perf_counter()
+    done = subprocess.run(command, env=env, capture_output=True, text=True)
+    wall = time.perf_counter() - start
+    if done.returncode != 0:
+        last = (done.stderr.strip().splitlines() or ["no message"])[-1]
+        raise UserError(f"bench compile: the run {' '.join(overrides)} failed: {last}")
+    metrics = read_json(out / "metrics.json")
+    summary = metrics["summary"]
+    return {
+        "wall_s": wall, "settle_s": summary["settle_seconds"],
+        "frame_s": statistics.median(r["seconds"] for r in metrics["frames"]),
+        "frames": summary["frames"], "particles": summary["particles"],
+        "steps_per_frame": summary["steps_per_frame"],
+    }
+
+
+@benchmark("compile")
+def bench_compile(quick: bool, device: torch.device) -> dict:
+    """The Quickstart (one thread) eager, compiled with an empty cache and compiled with the
+    cache that run filled: wall time, settle, median frame, and the compile cost and saving per
+    particle-step against ``sph.compile: auto``'s constants (CPU only)."""
+    sizes = ["scene.frames=3", "scene.resolution=32"] if quick else []
+    runs = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        cache = Path(tmp) / "cache"
+        for label, setting in (("eager", "false"), ("cold", "true"), ("warm", "true")):
+            runs[label] = _reconstruct_process(
+                [*sizes, f"sph.compile={setting}"], cache, Path(tmp) / label
+            )
+    steps = runs["eager"]["steps_per_frame"]
+    figures = {k: compile_figures(runs["eager"], runs[k], steps) for k in ("cold", "warm")}
+    return {
+        "machine": machine(), "load_after": os.getloadavg()[0], "runs": runs,
+        "figures": figures,
+        "auto_constants": {"compile_seconds": COMPILE_SECONDS,
+                           "saving_per_particle_step": COMPILE_SAVING_PER_PARTICLE_STEP},
+    }

@@ -358,8 +358,11 @@ class SPHConfig:
         0.2, "Divergence guard: a compression rho/rho_0 - 1 above this fails the step.", gt=0.0
     )
     max_failures: int = param(8, "Guard failures (rollback + halve dt) before giving up.", ge=0)
-    compile: bool = param(
-        False, "Run the pair passes and the neighbor search through torch.compile (falls back)."
+    compile: bool | Literal["auto"] = param(
+        "auto",
+        "Run the pair passes and the neighbor search through torch.compile (falls back): auto "
+        "(where the run is long enough to repay compiling; docs/BENCHMARKS.md 'Compilation'), "
+        "true or false.",
     )
 
 
@@ -533,6 +536,11 @@ class OutputConfig:
         True,
         "Write meshes/frame_NNNNN.ply, the fluid's surface mesh (splashsurf; settings in mesh.*),"
         " and score it: metrics/mesh_surface_rmse.",
+    )
+    background: bool = param(
+        True,
+        "Write files, events, metrics.json and checkpoints on a background thread, in order, "
+        "while the next frame is reconstructed (false: in the frame loop).",
     )
     video_max_width: int = param(
         3840,

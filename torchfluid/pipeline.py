@@ -64,6 +64,8 @@ from torchfluid.io.source import SourceInfo
 from torchfluid.memory import FLUID_ADVICE, MemoryBudget, fluid_bytes
 from torchfluid.mesh import MeshSettings, SurfaceMesh, reconstruct_mesh, top_surface
 from torchfluid.render.views import PatchView
+from torchfluid.runtime import CompileChoice, choose_compile
+from torchfluid.sph import compile_available, compile_cache_warm
 from torchfluid.sph.neighbors import minimum_image, neighbor_pairs
 from torchfluid.sph.solver import StepStats, WCSPHSolver
 from torchfluid.sph.state import FluidState
@@ -150,6 +152,7 @@ class InputPlan:
         first: the height fields of the input's first chunk (reused for its frames).
         camera: the camera the stage assumes (:meth:`HeightFieldPass.camera`).
         light: the light used, given or estimated (:meth:`LightEstimate.describe`).
+        compiled: whether the SPH steps go through ``torch.compile``, and why.
     """
 
     sizing: str
@@ -157,6 +160,7 @@ class InputPlan:
     first: HeightFields
     camera: dict[str, Any]
     light: dict[str, Any]
+    compiled: CompileChoice
 
 
 @dataclass(frozen=True)
@@ -372,6 +376,20 @@ def light_warnings(estimate: LightEstimate, tolerance_deg: float = 5.0) -> list[
     return warnings
 
 
+def run_compile_choice(cfg: Config, info: SourceInfo, particles: int) -> CompileChoice:
+    """:func:`~torchfluid.runtime.choose_compile` for a run of ``particles`` fluid particles over
+    the input's frames (the settle's steps and the guided steps, at most their ``dt``)."""
+    steps = None
+    if info.frames is not None:
+        schedule = FrameSchedule.from_rates(info.fps, cfg.guidance.dt, cfg.guidance.interpolate)
+        settle = math.ceil(cfg.guidance.settle_time / cfg.guidance.settle_dt)
+        steps = settle + info.frames * schedule.steps_per_frame
+    return choose_compile(
+        cfg.sph.compile, None if steps is None else steps * particles, compile_cache_warm(),
+        compile_available(),
+    )
+
+
 class Reconstructor:
     """Composes the stages for one input (frame size, pixel size, frame rate).
 
@@ -417,7 +435,7 @@ class Reconstructor:
     @classmethod
     def for_input(
         cls, cfg: Config, info: SourceInfo, first_frames: Tensor, device: torch.device,
-        budget: MemoryBudget | None = None,
+        budget: MemoryBudget | None = None, compiled: CompileChoice | None = None,
     ) -> tuple[Reconstructor, InputPlan]:
         """The Reconstructor of an input, sized from its first chunk of frames.
 
@@ -433,6 +451,8 @@ class Reconstructor:
             first_frames: (T, 1, H, W) the input's first chunk.
             device: where everything runs.
             budget: the memory the fluid may take (checked before it is allocated), or None.
+            compiled: whether the SPH steps are compiled (a resumed run's recorded choice), or
+                None to decide it here (:func:`run_compile_choice`).
 
         Raises:
             ConfigError: an unknown stage, or sizes the config cannot have.
@@ -465,9 +485,14 @@ class Reconstructor:
                 f"{block.particle_count():,} particles at spacing {block.spacing:.4g} m; "
                 + FLUID_ADVICE,
             )
+        if compiled is None:
+            compiled = run_compile_choice(cfg, info, block.particle_count())
+        cfg = replace(cfg, sph=replace(cfg.sph, compile=compiled.enabled))
         rec = cls(cfg, (h, w), info.pixel_size, info.fps, device, block=block, fields=fields_pass)
         warnings = (*fields_pass.warnings, *light_warnings(light))
-        return rec, InputPlan(sizing, warnings, first, fields_pass.camera(), light.describe())
+        return rec, InputPlan(
+            sizing, warnings, first, fields_pass.camera(), light.describe(), compiled
+        )
 
     # ------------------------------------------------------------------ a run
 

@@ -205,6 +205,78 @@ def cpu_threads(threads: int) -> Iterator[int]:
         torch.set_num_threads(old)
 
 
+#: Seconds ``torch.compile`` adds to a run before its steps pay: tracing and building the
+#: solver's functions with the compile cache empty (``cold``) or filled by an earlier run of the
+#: same torch (``warm``: tracing and loading only). The Quickstart with ``sph.compile=true``, one
+#: thread, on the 2-core VM (docs/BENCHMARKS.md "Compilation"): about 300 s cold, 33 s warm.
+COMPILE_SECONDS = {"cold": 300.0, "warm": 40.0}
+#: Seconds a compiled step saves per fluid particle against an eager one on one CPU thread: at
+#: 1,600 particles (the Quickstart) a guided step takes about 31 ms compiled against 38 ms eager.
+#: Larger fluids save more per particle (`bench sph`), so the figure errs on the side of eager.
+COMPILE_SAVING_PER_PARTICLE_STEP = 4e-6
+
+
+@dataclass(frozen=True)
+class CompileChoice:
+    """Whether a run's SPH steps go through ``torch.compile``, and why (in metrics.json).
+
+    Attributes:
+        enabled: the solver's pair passes and neighbor search are compiled.
+        source: ``setting`` (``sph.compile: true|false``), ``auto`` (:func:`choose_compile`) or
+            ``checkpoint`` (a resumed run keeps its start's choice: compiled and eager steps
+            round differently, and a resumed run continues bitwise).
+        particle_steps: fluid particles x SPH steps the run is expected to take (None: the
+            input does not say how many frames it has).
+        cache: ``warm`` or ``cold``: the compile cache held this torch's kernels already, or not.
+        reason: the rule that decided, in words.
+    """
+
+    enabled: bool
+    source: str
+    particle_steps: int | None
+    cache: str
+    reason: str
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def choose_compile(
+    setting: bool | str, particle_steps: int | None, cache_warm: bool, available: bool
+) -> CompileChoice:
+    """Whether a run of ``particle_steps`` fluid particle-steps compiles its SPH steps.
+
+    ``true`` or ``false`` wins (``true`` still runs eagerly where compilation is unavailable,
+    with a warning then). ``auto`` compiles only where the seconds the compiled steps save
+    (:data:`COMPILE_SAVING_PER_PARTICLE_STEP` per particle-step) exceed what compiling costs
+    (:data:`COMPILE_SECONDS` of the cache's state); a run of unknown length runs eagerly.
+
+    Example:
+        >>> choose_compile("auto", 1_600 * 1_000, cache_warm=True, available=True).enabled
+        False
+        >>> choose_compile("auto", 64_000 * 4_000, cache_warm=False, available=True).enabled
+        True
+        >>> choose_compile(True, 1_000, cache_warm=False, available=True).source
+        'setting'
+    """
+    cache = "warm" if cache_warm else "cold"
+
+    def made(enabled: bool, source: str, reason: str) -> CompileChoice:
+        return CompileChoice(enabled, source, particle_steps, cache, reason)
+
+    if setting is not None and setting != "auto":
+        return made(bool(setting), "setting", f"sph.compile = {str(bool(setting)).lower()}")
+    if not available:
+        return made(False, "auto", "torch.compile is unavailable (TORCHFLUID_NO_COMPILE)")
+    if particle_steps is None:
+        return made(False, "auto", "the run's length is unknown: compiling may not pay")
+    saving = COMPILE_SAVING_PER_PARTICLE_STEP * particle_steps
+    cost = COMPILE_SECONDS[cache]
+    pays = saving > cost
+    return made(pays, "auto", f"{particle_steps:,} particle-steps save about {saving:.0f} s "
+                f"compiled; compiling with a {cache} cache costs about {cost:.0f} s")
+
+
 def seed_everything(seed: int) -> None:
     """Seed Python, NumPy and torch (all devices) once at the start of a run."""
     random.seed(seed)

@@ -11,22 +11,11 @@ import torchfluid.run.loop as loop
 from torchfluid.config import load_config
 from torchfluid.run import checkpoints, load_checkpoint, reconstruct, run_heights
 
-TINY = """\
-name: tiny
-device: cpu
-scene: {resolution: 16, frames: 3}
-fluid: {spacing: 0.125, depth: 0.2}
-guidance: {settle_time: 0.05}
-output: {image_every: 0, points_every: 0, checkpoint_every: 1, render_video: false}
-"""
-
 
 @pytest.mark.slow
-def test_metrics_report_the_choice_and_a_resume_keeps_it(tmp_path, monkeypatch):
+def test_metrics_report_the_choice_and_a_resume_keeps_it(tiny_config, tmp_path, monkeypatch):
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
-    config = tmp_path / "tiny.yaml"
-    config.write_text(TINY)
-    cfg = load_config(config)
+    cfg = load_config(tiny_config)
     run = reconstruct(cfg, tmp_path / "run", progress=False, stop_after=1)
     first = json.loads((run / "metrics.json").read_text())["summary"]["threads"]
     assert first["source"] == "auto" and first["threads"] == 1 and first["particles"] == 128
@@ -39,10 +28,8 @@ def test_metrics_report_the_choice_and_a_resume_keeps_it(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
-def test_a_threads_setting_is_reported(tmp_path):
-    config = tmp_path / "tiny.yaml"
-    config.write_text(TINY)
-    cfg = load_config(config, ["threads=2", "scene.frames=1"])
+def test_a_threads_setting_is_reported(tiny_config, tmp_path):
+    cfg = load_config(tiny_config, ["threads=2", "scene.frames=1"])
     run = reconstruct(cfg, tmp_path / "run", progress=False)
     threads = json.loads((run / "metrics.json").read_text())["summary"]["threads"]
     assert threads["source"] == "setting" and threads["threads"] == 2

@@ -91,7 +91,9 @@ from torchfluid.run.summary import (
     material_match,
     summarize,
 )
+from torchfluid.run.writer import BackgroundWriter
 from torchfluid.runtime import (
+    CompileChoice,
     ThreadChoice,
     available_cores,
     busy_cores,
@@ -203,12 +205,15 @@ class RunProgress:
         rows: the per-frame metrics rows so far.
         settle_seconds: wall time of the settling.
         threads: the run's thread choice (:class:`~torchfluid.runtime.ThreadChoice` as a dict).
+        compiled: the run's compile choice (:class:`~torchfluid.runtime.CompileChoice` as a
+            dict).
     """
 
     state: ReconstructionState
     rows: list[dict[str, Any]] = field(default_factory=list)
     settle_seconds: float = 0.0
     threads: dict[str, Any] | None = None
+    compiled: dict[str, Any] | None = None
 
     @property
     def frames_done(self) -> int:
@@ -220,7 +225,7 @@ class RunProgress:
             "complete": complete, "frames_done": self.frames_done,
             "reconstruction": self.state.to_payload(), "rows": self.rows,
             "settle_seconds": float(self.settle_seconds), "rng": rng_states(),
-            "config": to_dict(cfg), "threads": self.threads,
+            "config": to_dict(cfg), "threads": self.threads, "compiled": self.compiled,
         }
 
     @classmethod
@@ -228,6 +233,7 @@ class RunProgress:
         return cls(
             ReconstructionState.from_payload(payload["reconstruction"], device),
             list(payload["rows"]), payload["settle_seconds"], payload.get("threads"),
+            payload.get("compiled"),
         )
 
 
@@ -260,6 +266,7 @@ class ReconstructionRun:
         # the earlier attempts' events from that frame on.
         self.logger = RunLogger(run_dir, purge_step=progress.frames_done)
         self.outputs = FrameOutputs(cfg, run_dir, self.logger, source.info.fps, last_frame)
+        self.writer = BackgroundWriter(enabled=cfg.output.background)
         self.material = material_match(
             rec, self.truth.initial_positions, progress.state.static_positions
         )
@@ -267,9 +274,11 @@ class ReconstructionRun:
     def frame(self, chunk: Chunk, fields: HeightFields, k: int) -> dict[str, Any]:
         """Reconstruct video frame ``progress.frames_done`` (chunk row ``k``) and write it out.
 
-        The frame's events are flushed before its metrics.json and checkpoint are written, so a
-        checkpoint never lacks its frames' events; the seconds of those two writes are reported in
-        the next frame's ``time/io``.
+        The frame's files and events, then its metrics.json and checkpoint, go to the run's
+        :class:`~torchfluid.run.writer.BackgroundWriter` in that order (a checkpoint never lands
+        before its frame's files and events) while the next frame is reconstructed; ``time/io``
+        is the time the loop waited to hand them over (a full queue, or ``output.background:
+        false``).
         """
         p, rec = self.progress, self.rec
         frame = chunk.frames[k]
@@ -308,21 +317,23 @@ class ReconstructionRun:
         p.state = state
         p.rows.append(row)
         with self.clock("io"):
-            self.outputs.write(frame, fields, k, result, top, perspective, mesh)
+            self.writer.submit(self.outputs.write, frame, fields, k, result, top, perspective,
+                               mesh)
         times = {"heightfield": fields.seconds_per_frame, **self.clock.take()}
         summary = self.summary()
-        self.outputs.log_scalars(row, times, summary)
-        self.logger.flush()
         with self.clock("io"):
+            self.writer.submit(self.outputs.log_scalars, row, times, summary)
+            self.writer.submit(self.logger.flush)
             self.write_metrics("in_progress", summary=summary)
             every = self.cfg.output.checkpoint_every
             if every and p.frames_done % every == 0:
                 self.checkpoint()
         return row
 
-    def checkpoint(self, complete: bool = False) -> Path:
-        return save_checkpoint(
-            self.run_dir, self.progress.payload(self.cfg, complete),
+    def checkpoint(self, complete: bool = False) -> None:
+        """Queue the checkpoint of the progress now (its payload and RNG states taken now)."""
+        self.writer.submit(
+            save_checkpoint, self.run_dir, self.progress.payload(self.cfg, complete),
             self.cfg.output.keep_checkpoints,
         )
 
@@ -335,36 +346,50 @@ class ReconstructionRun:
     def write_metrics(
         self, status: str, error: str | None = None, summary: dict[str, Any] | None = None
     ) -> None:
-        """Rewrite metrics.json (atomic): the status (and for a failed run, why), the summary so
-        far (``summary``, or computed) and every frame's row."""
+        """Queue a rewrite of metrics.json (atomic): the status (and for a failed run, why), the
+        summary so far (``summary``, or computed) and every frame's row, as they are now."""
         data: dict[str, Any] = {"status": status}
         if error is not None:
             data["error"] = error
         summary = self.summary() if summary is None else summary
-        rows = self.progress.rows
-        write_json(self.run_dir / "metrics.json", {**data, "summary": summary, "frames": rows})
+        rows = list(self.progress.rows)
+        self.writer.submit(
+            write_json, self.run_dir / "metrics.json", {**data, "summary": summary, "frames": rows}
+        )
 
     def stop(self, status: str) -> None:
         """End early (resumable): checkpoint, metrics.json, render.mp4 of the frames so far."""
         self.checkpoint()
         self.write_metrics(status)
+        self.writer.flush()
         if self.cfg.output.render_video:
             self.outputs.video.encode(self.progress.frames_done)
 
     def finish(self) -> dict[str, Any]:
         """End a complete run: render.mp4, final checkpoint, metrics.json, hparams; the summary."""
+        self.writer.flush()  # the frames' images, before they are encoded
         if self.cfg.output.render_video:
             self.outputs.video.encode(self.progress.frames_done)
         self.checkpoint(complete=True)
         self.write_metrics("complete")
+        self.writer.flush()
         summary = self.summary()
         logged = [f"summary/{k}" for k in SUMMARY_KEYS if summary[k] is not None]
         self.logger.hparams(hparams(self.cfg, self.rec), logged)
         self.outputs.video.remove()
         return summary
 
-    def close(self) -> None:
-        self.logger.close()
+    def close(self, raise_errors: bool = True) -> None:
+        """Finish what the writer holds, then close the logger; ``raise_errors=False`` (a run
+        already failing) logs a writer's error instead of raising it over the first one."""
+        try:
+            self.writer.close()
+        except Exception as exc:  # noqa: BLE001 - only when told not to raise
+            if raise_errors:
+                raise
+            log.warning("writing the run's last outputs failed too: %s", error_line(exc))
+        finally:
+            self.logger.close()
 
 
 def _chunks_with_fields(
@@ -433,6 +458,18 @@ def run_threads(
     return choose_threads(particles, available_cores(), busy, cfg.threads, env)
 
 
+def resumed_compile(cfg: Config, checkpoint: dict[str, Any] | None) -> CompileChoice | None:
+    """The compile choice a resumed run with ``sph.compile: auto`` keeps (compiled and eager
+    steps round differently; a resumed run continues bitwise), or None to decide anew."""
+    recorded = (checkpoint or {}).get("compiled")
+    if cfg.sph.compile != "auto" or not recorded:
+        return None
+    return CompileChoice(
+        bool(recorded["enabled"]), "checkpoint", recorded["particle_steps"], recorded["cache"],
+        f"resumed: the choice the run's start made ({recorded['source']}: {recorded['reason']})",
+    )
+
+
 def _holds_run(run_dir: Path) -> bool:
     return bool(checkpoints(run_dir)) or (run_dir / "metrics.json").exists()
 
@@ -498,9 +535,13 @@ def _reconstruct(
             RenderFrames(directory.path, 1.0).remove()
             log.info("%s is complete (%d frames)", directory.path, checkpoint["frames_done"])
             return directory.path
-        rec, plan = Reconstructor.for_input(cfg, source.info, first.frames, device, budget)
+        rec, plan = Reconstructor.for_input(
+            cfg, source.info, first.frames, device, budget, resumed_compile(cfg, checkpoint)
+        )
         if plan.sizing != "fixed sizes":
             log.info("fluid sizing: %s", plan.sizing)
+        log.info("SPH steps %s (%s)", "compiled" if plan.compiled.enabled else "eager",
+                 plan.compiled.reason)
         choice = run_threads(cfg, rec.block.particle_count(), checkpoint)
         torch.set_num_threads(choice.threads)
         log.info("%d CPU thread%s (%s)", choice.threads, "" if choice.threads == 1 else "s",
@@ -515,6 +556,7 @@ def _reconstruct(
             state = rec.start(source.truth.shared_initial_positions(rec.block.particle_count()))
             start = RunProgress(state, settle_seconds=time.perf_counter() - t0)
         start.threads = choice.as_dict()
+        start.compiled = plan.compiled.as_dict()
         count = source.info.frames  # None where a video does not say
         if stop_after is not None:
             count = stop_after if count is None else min(count, stop_after)
@@ -540,9 +582,10 @@ def _reconstruct(
         if run is not None and run.progress.rows:
             directory.release_space()
             run.write_metrics(status, error=error_line(exc))
+            run.close(raise_errors=False)
         elif not resume:
             if run is not None:
-                run.close()
+                run.close(raise_errors=False)
             directory.discard()  # nothing reconstructed: leave nothing behind
         raise
     finally:

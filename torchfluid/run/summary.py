@@ -277,6 +277,7 @@ def summarize(
         "noisy_frames": quality["noisy_frames"],
         "sizing": plan.sizing,
         "threads": threads,
+        "compiled": plan.compiled.as_dict(),
         "camera": {**plan.camera, **_albedo_range(rows)},
         "light": plan.light,
         **light_summary(rows),

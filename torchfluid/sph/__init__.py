@@ -5,6 +5,7 @@ The public names are re-exported here::
     from torchfluid.sph import WCSPHSolver, FluidState, lattice_block, neighbor_pairs, Box
 """
 
+from torchfluid.sph._compile import compile_available, compile_cache_dir, compile_cache_warm
 from torchfluid.sph.boundary import boundary_volumes, box_boundary_particles
 from torchfluid.sph.kernels import (
     cubic_spline,
@@ -46,6 +47,9 @@ __all__ = [
     "box_boundary_particles",
     "brute_force_pairs",
     "build_neighbor_list",
+    "compile_available",
+    "compile_cache_dir",
+    "compile_cache_warm",
     "cubic_spline",
     "cubic_spline_grad",
     "cubic_spline_grad_factor",

@@ -444,7 +444,8 @@ class WCSPHSolver:
         periodic = tuple([cfg.periodic] * (dim - 1) + [False])
         self.box = Box(self.lo, self.hi, periodic)
         self.skin = cfg.skin * self.h
-        self.compile = bool(cfg.compile)
+        # ``auto`` is a run's decision (the pipeline's); a solver built on its own runs eagerly.
+        self.compile = cfg.compile is True
         self.closed_top = bool(closed_top)
         layers = cfg.boundary_layers or math.ceil(cfg.smoothing_ratio - 1e-9)
         self.boundary_positions = box_boundary_particles(

@@ -1,0 +1,85 @@
+"""The background writer: order, bounded queue, errors raised in the loop's thread, and a run
+that writes the same files with it as without it."""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import pytest
+
+from torchfluid.config import load_config
+from torchfluid.io.ply import read_ply
+from torchfluid.run import reconstruct
+from torchfluid.run.writer import BackgroundWriter
+
+
+def test_jobs_run_in_order_off_the_callers_thread():
+    seen = []
+    with BackgroundWriter() as writer:
+        for k in range(20):
+            writer.submit(lambda k=k: seen.append((k, threading.current_thread().name)))
+        writer.flush()
+        assert [k for k, _ in seen] == list(range(20))
+    assert {name for _, name in seen} == {"torchfluid-writer"}
+
+
+def test_a_full_queue_holds_the_caller_back():
+    gate, queued = threading.Event(), threading.Event()
+    writer = BackgroundWriter(depth=1)
+    writer.submit(gate.wait)  # running: holds the thread
+    writer.submit(lambda: None)  # waiting: fills the queue
+
+    def third():
+        writer.submit(lambda: None)
+        queued.set()
+
+    caller = threading.Thread(target=third)
+    caller.start()
+    assert not queued.wait(0.3)  # blocked while the queue is full
+    gate.set()
+    assert queued.wait(5)
+    caller.join()
+    writer.close()
+
+
+def test_an_error_reaches_the_caller_and_stops_later_jobs():
+    done = []
+    writer = BackgroundWriter()
+    writer.submit(lambda: (_ for _ in ()).throw(OSError("No space left on device")))
+    writer.submit(done.append, 1)  # after a failure nothing more is written
+    with pytest.raises(OSError, match="No space left"):
+        writer.flush()
+    assert done == []
+    writer.close()
+
+
+def test_disabled_runs_in_place():
+    seen = []
+    writer = BackgroundWriter(enabled=False)
+    writer.submit(lambda: seen.append(threading.current_thread().name))
+    assert seen == [threading.current_thread().name]
+    writer.close()
+
+
+@pytest.mark.slow
+def test_a_run_writes_the_same_with_and_without_it(tiny_config, tmp_path):
+    runs = {}
+    for background in (True, False):
+        cfg = load_config(tiny_config, [
+            f"output.background={str(background).lower()}", "output.image_every=2",
+            "output.render_video=true", "output.meshes=false",
+        ])
+        runs[background] = reconstruct(cfg, tmp_path / str(background), progress=False)
+    rows = {}
+    for background, run in runs.items():
+        metrics = json.loads((run / "metrics.json").read_text())
+        assert metrics["status"] == "complete"
+        rows[background] = [{k: v for k, v in r.items() if k != "seconds"}
+                            for r in metrics["frames"]]
+        assert (run / "render.mp4").stat().st_size > 0
+    assert rows[True] == rows[False]
+    for name in ("frame_00000.ply", "frame_00002.ply"):
+        a = read_ply(runs[True] / "particles" / name)
+        b = read_ply(runs[False] / "particles" / name)
+        assert a.keys() == b.keys() and all((a[k] == b[k]).all() for k in a)
