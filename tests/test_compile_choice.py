@@ -10,6 +10,7 @@ import pytest
 
 import torchfluid.sph._compile as compiling
 from torchfluid.config import load_config
+from torchfluid.guidance.fluid import FluidBlock
 from torchfluid.io.source import SourceInfo
 from torchfluid.pipeline import run_compile_choice
 from torchfluid.run import checkpoints, load_checkpoint, reconstruct
@@ -56,9 +57,10 @@ def test_the_run_length_counts_settle_and_guided_steps():
     cfg = load_config(None, ["guidance.settle_time=0.25", "guidance.settle_dt=0.01"])
     info = SourceInfo(input="scene", frames=25, fps=25.0, frame_size=(16, 16), pixel_size=0.01,
                       synthetic=True)
-    choice = run_compile_choice(cfg, info, particles=1_000)
-    assert choice.particle_steps == (25 + 25 * 40) * 1_000  # 0.25 s / 0.01 s + 25 x 40
-    unknown = run_compile_choice(cfg, dataclasses.replace(info, frames=None), 1_000)
+    block = FluidBlock.fit(0.5, 0.4, 0.05, 0.2, 0.0, 2.0, True)  # 10 x 8 x 4 particles
+    choice = run_compile_choice(cfg, info, block)
+    assert choice.particle_steps == (25 + 25 * 40) * 320  # 0.25 s / 0.01 s + 25 x 40
+    unknown = run_compile_choice(cfg, dataclasses.replace(info, frames=None), block)
     assert unknown.particle_steps is None and not unknown.enabled
 
 

@@ -347,7 +347,12 @@ class SPHConfig:
         1e-5, "Smallest adaptive time step, s; hitting it is reported.", gt=0.0
     )
     dt_max: float = param(0.01, "Largest time step, s.", gt=0.0)
-    skin: float = param(0.2, "Verlet skin as a fraction of h.", ge=0.0, le=1.0)
+    skin: float | Literal["auto"] = param(
+        "auto",
+        "Verlet skin as a fraction of h, or auto: sized at every rebuild from the fastest "
+        "particle's step length (docs/sph.md 'Verlet skin').",
+        ge=0.0, le=1.0,
+    )
     periodic: bool = param(
         True, "Periodic lateral boundaries (open water) instead of walls (a tank: false)."
     )
@@ -384,7 +389,12 @@ class GuidanceConfig:
         "(torchfluid.guidance.flow; 0: off, the paper).",
         ge=0.0,
     )
-    dt: float = param(0.001, "Time step of the guided phase, s (paper: 0.001).", gt=0.0)
+    dt: float | Literal["auto"] = param(
+        0.001,
+        "Time step of the guided phase, s (paper: 0.001), or auto: the fewest steps per frame "
+        "with an acoustic Courant number c dt / h' of at most 1.1 (docs/sph.md 'Guided step').",
+        gt=0.0,
+    )
     settle_time: float = param(
         0.25, "Simulated seconds of unguided settling (five settle_damping_time).", ge=0.0
     )

@@ -67,7 +67,7 @@ from torchfluid.render.views import PatchView
 from torchfluid.runtime import CompileChoice, choose_compile
 from torchfluid.sph import compile_available, compile_cache_warm
 from torchfluid.sph.neighbors import minimum_image, neighbor_pairs
-from torchfluid.sph.solver import StepStats, WCSPHSolver
+from torchfluid.sph.solver import StepStats, WCSPHSolver, sound_speed
 from torchfluid.sph.state import FluidState
 
 #: Verlet skin of the fluid-target pair list, in units of h.
@@ -376,12 +376,38 @@ def light_warnings(estimate: LightEstimate, tolerance_deg: float = 5.0) -> list[
     return warnings
 
 
-def run_compile_choice(cfg: Config, info: SourceInfo, particles: int) -> CompileChoice:
-    """:func:`~torchfluid.runtime.choose_compile` for a run of ``particles`` fluid particles over
-    the input's frames (the settle's steps and the guided steps, at most their ``dt``)."""
+#: ``guidance.dt: auto``: the largest acoustic Courant number ``c dt / h'`` of a guided step. Both
+#: stability maps (docs/BENCHMARKS.md "Stability maps") hold every guided cell stable up to 1.1
+#: and lose every one from 2.2 on; the dam break's edge is 1.6-3.2.
+GUIDED_COURANT = 1.1
+
+
+def frame_schedule(cfg: Config, fps: float, block: FluidBlock) -> FrameSchedule:
+    """The guided steps per frame of ``block`` in a video at ``fps``: ``guidance.dt``, or for
+    ``auto`` the fewest steps with ``c dt / h'`` at most :data:`GUIDED_COURANT`.
+
+    Example:
+        >>> from torchfluid.config import load_config
+        >>> cfg = load_config(None, ["guidance.dt=auto"])
+        >>> block = FluidBlock.fit(1.0, 1.0, 0.05, 0.2, 0.0, 2.0, True)
+        >>> frame_schedule(cfg, 25.0, block).steps_per_frame  # c = 19.8 m/s, h' = 0.05 m
+        15
+    """
+    g = cfg.guidance
+    if g.dt != "auto":
+        return FrameSchedule.from_rates(fps, g.dt, g.interpolate)
+    c = sound_speed(cfg.sph, block.depth)
+    h_prime = 0.5 * cfg.sph.smoothing_ratio * block.spacing
+    return FrameSchedule.within(fps, GUIDED_COURANT * h_prime / c, g.interpolate)
+
+
+def run_compile_choice(cfg: Config, info: SourceInfo, block: FluidBlock) -> CompileChoice:
+    """:func:`~torchfluid.runtime.choose_compile` for a run of ``block`` over the input's frames
+    (the settle's steps and the guided steps, at most their ``dt``)."""
+    particles = block.particle_count()
     steps = None
     if info.frames is not None:
-        schedule = FrameSchedule.from_rates(info.fps, cfg.guidance.dt, cfg.guidance.interpolate)
+        schedule = frame_schedule(cfg, info.fps, block)
         settle = math.ceil(cfg.guidance.settle_time / cfg.guidance.settle_dt)
         steps = settle + info.frames * schedule.steps_per_frame
     return choose_compile(
@@ -424,7 +450,7 @@ class Reconstructor:
         self.block = block or block_from_config(cfg, self.extent_x, self.extent_y)
         b = self.block
         self.solver = make_solver(b, cfg, device)
-        self.schedule = FrameSchedule.from_rates(fps, cfg.guidance.dt, cfg.guidance.interpolate)
+        self.schedule = frame_schedule(cfg, fps, b)
         self.weights = GuidanceWeights.from_paper_units(
             cfg.guidance.w_a, cfg.guidance.w_m, b.h, self.schedule.dt, cfg.guidance.w_flow
         )
@@ -486,7 +512,7 @@ class Reconstructor:
                 + FLUID_ADVICE,
             )
         if compiled is None:
-            compiled = run_compile_choice(cfg, info, block.particle_count())
+            compiled = run_compile_choice(cfg, info, block)
         cfg = replace(cfg, sph=replace(cfg.sph, compile=compiled.enabled))
         rec = cls(cfg, (h, w), info.pixel_size, info.fps, device, block=block, fields=fields_pass)
         warnings = (*fields_pass.warnings, *light_warnings(light))

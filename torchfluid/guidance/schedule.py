@@ -7,6 +7,7 @@ set to ``T / Psi`` exactly, so that the simulation clock meets every frame time.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from torchfluid.errors import ConfigError
@@ -47,6 +48,19 @@ class FrameSchedule:
                 "it must be at most 1/fps"
             )
         steps = max(1, round(interval / dt))
+        return cls(interval, steps, interval / steps, interpolate)
+
+    @classmethod
+    def within(cls, fps: float, dt_max: float, interpolate: bool = False) -> FrameSchedule:
+        """The schedule with the fewest guided steps per frame whose step is at most ``dt_max``.
+
+        >>> FrameSchedule.within(25.0, 0.0028).steps_per_frame  # 0.04 s / 15 = 2.67 ms
+        15
+        """
+        if fps <= 0:
+            raise ConfigError(f"video frame rate must be > 0, got {fps}")
+        interval = 1.0 / fps
+        steps = max(1, math.ceil(interval / dt_max - 1e-9))
         return cls(interval, steps, interval / steps, interpolate)
 
     def target_weight(self, elapsed: float) -> float:

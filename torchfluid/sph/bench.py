@@ -46,7 +46,9 @@ SPACING = 0.01
 class BruteForceSolver(WCSPHSolver):
     """The same solver with an O(N^2) neighbor search at every new position (the reference)."""
 
-    def neighbor_list(self, positions: Tensor, cache: StepCache | None = None) -> NeighborList:
+    def neighbor_list(
+        self, positions: Tensor, cache: StepCache | None = None, step_length: float | None = None
+    ) -> NeighborList:
         if cache is not None and cache.positions is positions:
             return cache.neighbors
         sources = torch.cat([positions, self.boundary_positions])

@@ -1237,10 +1237,12 @@ def update_neighbor_list(
     force: bool = False,
     chunk_size: int = DEFAULT_CHUNK,
     compile: bool = False,
+    skin: float | None = None,
 ) -> NeighborList:
     """``neighbor_list`` itself if still valid for ``positions``, else a rebuilt one.
 
-    A rebuild keeps the capacity unless it overflows (then the list's ``overflow`` policy applies).
+    A rebuild keeps the capacity unless it overflows (then the list's ``overflow`` policy applies),
+    and takes ``skin`` (absolute) as its skin when given, else the list's.
 
     Example:
         >>> x = torch.rand(50, 2)
@@ -1256,7 +1258,7 @@ def update_neighbor_list(
     return _build(
         positions,
         nl.radius,
-        nl.skin,
+        nl.skin if skin is None else float(skin),
         nl.static_sources,
         nl.box,
         nl.include_self,

@@ -78,6 +78,13 @@ __all__ = [
 # the force pass. Beyond it, storing and reloading 4 floats per entry cost more than the gather of
 # the source positions it saves (a 256k block, 15 M entries, ran 10 % slower with it).
 _KEEP_GEOMETRY_ENTRIES = 1 << 23
+#: ``sph.skin: auto``: a rebuild of the Verlet list costs about this many steps on it (1.7 at
+#: 1.6k particles eager, 1-3 at 64k eager and compiled: docs/BENCHMARKS.md "SPH engine").
+SKIN_REBUILD_STEPS = 2.0
+#: ``sph.skin: auto``: the skin stays within these fractions of h.
+SKIN_RANGE = (0.05, 0.3)
+#: ``sph.skin: auto``: the skin (fraction of h) of a list built without a step length to size it.
+SKIN_WITHOUT_SPEED = 0.2
 
 ExternalAcceleration = Callable[[FluidState, Tensor], Tensor]
 """``f(state, densities) -> (N, d)`` acceleration in m/s^2 added to the internal forces."""
@@ -208,6 +215,25 @@ def tait_pressure(
 
 
 # --------------------------------------------------------------------------- pair passes
+
+
+def sound_speed(cfg: SPHConfig, fluid_height: float) -> float:
+    """The speed of sound of a fluid ``fluid_height`` deep, m/s: ``sph.sound_speed``, else ten
+    times ``sph.v_max`` or the fall speed ``sqrt(2 g H)`` (a Mach number of 0.1 or less).
+
+    Example:
+        >>> round(sound_speed(SPHConfig(), 0.2), 2)
+        19.81
+    """
+    if cfg.sound_speed is not None:
+        return float(cfg.sound_speed)
+    v_max = cfg.v_max if cfg.v_max is not None else math.sqrt(2.0 * cfg.gravity * fluid_height)
+    if not v_max > 0:
+        raise ValueError(
+            "cannot derive the speed of sound: gravity or fluid height is 0; "
+            "set sph.sound_speed or sph.v_max"
+        )
+    return 10.0 * v_max
 
 
 def _gather(table: Tensor, nbrs: Tensor) -> list[Tensor]:
@@ -430,20 +456,13 @@ class WCSPHSolver:
         self.mass = cfg.rest_density * self.spacing**dim
         self.gamma = cfg.gamma
         height = fluid_height if fluid_height is not None else self.hi[-1] - self.lo[-1]
-        if cfg.sound_speed is not None:
-            self.sound_speed = float(cfg.sound_speed)
-        else:
-            v_max = cfg.v_max if cfg.v_max is not None else math.sqrt(2.0 * cfg.gravity * height)
-            if not v_max > 0:
-                raise ValueError(
-                    "cannot derive the speed of sound: gravity or fluid height is 0; "
-                    "set sph.sound_speed or sph.v_max"
-                )
-            self.sound_speed = 10.0 * v_max
+        self.sound_speed = sound_speed(cfg, height)
         self.stiffness = cfg.rest_density * self.sound_speed**2 / cfg.gamma
         periodic = tuple([cfg.periodic] * (dim - 1) + [False])
         self.box = Box(self.lo, self.hi, periodic)
-        self.skin = cfg.skin * self.h
+        self.auto_skin = cfg.skin == "auto"
+        #: the skin of a list built without a step length (absolute); see :meth:`skin_for`
+        self.skin = (SKIN_WITHOUT_SPEED if self.auto_skin else float(cfg.skin)) * self.h
         # ``auto`` is a run's decision (the pipeline's); a solver built on its own runs eagerly.
         self.compile = cfg.compile is True
         self.closed_top = bool(closed_top)
@@ -520,32 +539,61 @@ class WCSPHSolver:
         rho = state.densities if state.densities is not None else self.densities(state)
         return self.pressures(rho)
 
-    def build_neighbors(self, positions: Tensor) -> NeighborList:
-        """A fresh fluid+boundary Verlet list for ``positions`` (radius h, the solver's skin)."""
+    def skin_for(self, step_length: float | None) -> float:
+        """The skin (absolute) of a list built where the fastest particle moves ``step_length``
+        per step (None: not known, :attr:`skin`).
+
+        A wider skin makes every step's pair passes longer (the list's entries grow as
+        ``(1 + s/h)^d``) and its rebuilds rarer (one per ``s / (2 step_length)`` steps). With a
+        rebuild costing :data:`SKIN_REBUILD_STEPS` steps, the sum is least near
+        ``s/h = sqrt(2 R u / d)``, ``u = step_length / h``; ``sph.skin: auto`` takes that within
+        :data:`SKIN_RANGE`, a fixed ``sph.skin`` is returned as it is.
+
+        Example:
+            >>> solver = WCSPHSolver((0.0, 0.0, 0.0), (0.2, 0.2, 0.2), spacing=0.02)
+            >>> round(solver.skin_for(0.0) / solver.h, 3)  # at rest: the narrowest skin
+            0.05
+            >>> round(solver.skin_for(0.002) / solver.h, 3)  # 5 % of h per step
+            0.258
+        """
+        if not self.auto_skin or step_length is None:
+            return self.skin
+        u = max(0.0, float(step_length)) / self.h
+        fraction = math.sqrt(2.0 * SKIN_REBUILD_STEPS * u / self.dim)
+        return min(max(fraction, SKIN_RANGE[0]), SKIN_RANGE[1]) * self.h
+
+    def build_neighbors(self, positions: Tensor, skin: float | None = None) -> NeighborList:
+        """A fresh fluid+boundary Verlet list for ``positions`` (radius h, skin ``skin`` or the
+        solver's :attr:`skin`)."""
         return build_neighbor_list(
             positions,
             self.h,
-            skin=self.skin,
+            skin=self.skin if skin is None else skin,
             static_sources=self.boundary_positions,
             box=self.box,
             compile=self.compile,
         )
 
-    def neighbor_list(self, positions: Tensor, cache: StepCache | None = None) -> NeighborList:
+    def neighbor_list(
+        self, positions: Tensor, cache: StepCache | None = None, step_length: float | None = None
+    ) -> NeighborList:
         """The fluid+boundary Verlet list at ``positions``.
 
         That is the ``cache``'s list itself when the cache is for these positions, else the
         cache's list updated (rebuilt once a particle has moved more than half the skin), and a
-        new list without a cache. Nothing is stored: a step passes the list on in its cache.
+        new list without a cache. A list built here takes :meth:`skin_for` ``step_length`` (the
+        fastest particle's step, when the caller knows it). Nothing is stored: a step passes the
+        list on in its cache.
         """
         self._check_cache(cache)
         if cache is not None and cache.positions is positions:
             return cache.neighbors
         nl = None if cache is None else cache.neighbors
+        skin = self.skin_for(step_length)
         if nl is None or nl.n_query != positions.shape[0]:
-            nl = self.build_neighbors(positions)
+            nl = self.build_neighbors(positions, skin)
         else:
-            nl = update_neighbor_list(nl, positions, compile=self.compile)
+            nl = update_neighbor_list(nl, positions, compile=self.compile, skin=skin)
         if nl.overflowed:  # pragma: no cover - the solver's lists grow instead
             raise RuntimeError("neighbor list overflowed")
         return nl
@@ -578,7 +626,7 @@ class WCSPHSolver:
         """
         self._check_state(state)
         self._check_cache(cache)
-        rho, at_state = self._state_densities(state, cache)
+        rho, at_state = self._state_densities(state, cache, None, self.config.dt_max)
         return self._acceleration(state, rho, external_acceleration, at_state)[0]
 
     # ----------------------------------------------------------------- stepping
@@ -626,7 +674,9 @@ class WCSPHSolver:
         self._check_state(state)
         self._check_cache(cache)
         cfg = self.config
-        rho, cache = self._state_densities(state, cache)
+        rho, cache = self._state_densities(
+            state, cache, dt, cfg.dt_max if dt_max is None else float(dt_max)
+        )
         accel, cache = self._acceleration(state, rho, external_acceleration, cache)
         vmax0, amax0 = self._max_speed_and_acceleration(state.velocities, accel, cache)
         bound = self.stable_dt(vmax0, amax0) if math.isfinite(vmax0 + amax0) else 0.0
@@ -648,7 +698,7 @@ class WCSPHSolver:
         while True:
             new_v = state.velocities + dt * accel
             new_x = wrap_positions(state.positions + dt * new_v, self.box)
-            failure, speed, err, count, checked = self._check_step(new_x, new_v, cache)
+            failure, speed, err, count, checked = self._check_step(new_x, new_v, cache, dt)
             if checked is not None:  # a rejected try's list is where the next try's update starts
                 cache = checked
             if not failure:
@@ -804,20 +854,22 @@ class WCSPHSolver:
         base: StepCache | None,
         x_t: Tensor | None = None,
         velocity: tuple[Tensor, Tensor, float] | None = None,
+        step_length: float | None = None,
     ) -> StepCache:
         """The cache at positions ``x``: ``base`` itself when it is for ``x``, else the list of
         ``base`` updated to ``x`` (a new one without ``base``) and the density pass there.
 
         ``x_t`` is :func:`columns` of ``x`` when the caller has it; ``velocity`` is
         ``(velocities, their columns, their largest speed)`` to record, else those of ``base``
-        carry over (they belong to their velocities, not to the positions).
+        carry over (they belong to their velocities, not to the positions). ``step_length``
+        sizes the skin of a list built here (:meth:`neighbor_list`).
         """
         if base is not None and base.positions is x:
             if velocity is None:
                 return base
             v, v_t, speed = velocity
             return replace(base, velocities=v, velocity_columns=v_t, max_speed=speed)
-        nl = self.neighbor_list(x, base)
+        nl = self.neighbor_list(x, base, step_length)
         if base is not None and base.neighbors is nl:
             nbrs, masses, pairs = base.matrix, base.masses, base.boundary_pairs
         else:
@@ -858,14 +910,24 @@ class WCSPHSolver:
         )
 
     def _state_densities(
-        self, state: FluidState, cache: StepCache | None
+        self, state: FluidState, cache: StepCache | None, dt: float | None, dt_max: float
     ) -> tuple[Tensor, StepCache]:
-        """The densities a step uses at ``state`` and the cache at its positions.
+        """The densities a step of ``dt`` (None: adaptive, at most ``dt_max``) uses at ``state``
+        and the cache at its positions.
 
         A state's own densities are used when ``cache`` is for its positions (they were computed
         there, with that list), else the cache's.
         """
-        at_state = self._cache_at(state.positions, cache)
+        step_length = None
+        if self.auto_skin and (cache is None or cache.positions is not state.positions):
+            known = cache is not None and cache.velocities is state.velocities
+            speed = cache.max_speed if known else None
+            if speed is None:
+                speed = math.sqrt(float(_sum_squares(state.velocities, 1).amax())) if state.n else 0
+            # an adaptive step is at most the acoustic bound (the force bound is not known yet)
+            step = dt if dt is not None else min(dt_max, self.stable_dt(speed, 0.0))
+            step_length = speed * step
+        at_state = self._cache_at(state.positions, cache, step_length=step_length)
         if at_state is cache and state.densities is not None:
             return state.densities, at_state
         return at_state.densities, at_state
@@ -1033,10 +1095,11 @@ class WCSPHSolver:
         return math.sqrt(vmax2), math.sqrt(amax2)
 
     def _check_step(
-        self, x: Tensor, v: Tensor, base: StepCache
+        self, x: Tensor, v: Tensor, base: StepCache, dt: float
     ) -> tuple[str, float, float, float, StepCache | None]:
-        """Guard of a candidate state: "" when it passes, else what failed; its figures; and the
-        cache at the candidate when the guard got as far as its density pass (else None)."""
+        """Guard of a candidate state of a step of ``dt``: "" when it passes, else what failed;
+        its figures; and the cache at the candidate when the guard got as far as its density
+        pass (else None)."""
         cfg = self.config
         if x.shape[0] == 0:
             return "", 0.0, 0.0, 0.0, None
@@ -1068,7 +1131,7 @@ class WCSPHSolver:
                 math.nan,
                 None,
             )
-        cache = self._cache_at(x, base, x_t=x_t, velocity=(v, v_t, vmax))
+        cache = self._cache_at(x, base, x_t=x_t, velocity=(v, v_t, vmax), step_length=vmax * dt)
         rho, count = cache.densities, cache.counts
         err_t = (rho.max() / self.rest_density - 1.0).clamp(min=0.0)
         err, mean_count = torch.stack([err_t, count.to(rho.dtype).mean()]).tolist()
