@@ -548,9 +548,11 @@ class OutputConfig:
         " and score it: metrics/mesh_surface_rmse.",
     )
     background: bool = param(
-        True,
+        False,
         "Write files, events, metrics.json and checkpoints on a background thread, in order, "
-        "while the next frame is reconstructed (false: in the frame loop).",
+        "while the next frame is reconstructed: for slow disks; on a local disk the writer "
+        "holds Python's lock the frame loop needs and costs more than it saves "
+        "(docs/BENCHMARKS.md 'Speed of the main job').",
     )
     video_max_width: int = param(
         3840,

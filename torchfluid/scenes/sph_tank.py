@@ -33,6 +33,9 @@ from torchfluid.scenes.base import Scene, register_scene
 from torchfluid.sph.solver import StepCache
 from torchfluid.sph.state import FluidState
 
+#: The Verlet skin (fraction of h) of the tank's own simulation.
+TRUTH_SKIN = 0.2
+
 
 class SphTankScene(Scene):
     """A shaken, sloshing SPH tank seen from above (see the module doc)."""
@@ -55,8 +58,10 @@ class SphTankScene(Scene):
         )
         alpha = cfg.sph.viscosity if s.tank.viscosity < 0 else s.tank.viscosity
         # The tank's own fluid: particle set, depth and viscosity (each defaults to the model's).
+        # Its Verlet skin is fixed: a skin changes only the order of the sums, but this tank is
+        # chaotic, and the ground truth should not move with the model's list settings.
         self.cfg = replace(
-            cfg, sph=replace(cfg.sph, periodic=False, viscosity=alpha),
+            cfg, sph=replace(cfg.sph, periodic=False, viscosity=alpha, skin=TRUTH_SKIN),
             fluid=replace(cfg.fluid, spacing=float(spacing), depth=float(depth)),
         )
         self.block = block_from_config(self.cfg, s.extent, s.extent)
