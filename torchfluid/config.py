@@ -301,10 +301,12 @@ class FluidConfig:
 
 @dataclass(frozen=True)
 class SPHConfig:
-    """The SPH solver (weakly compressible, Becker & Teschner 2007); see torchfluid.sph."""
+    """The SPH solver (WCSPH, Becker & Teschner 2007, or DFSPH, Bender & Koschier 2017)."""
 
-    solver: Literal["wcsph"] = param(
-        "wcsph", "SPH method: wcsph (weakly compressible, Tait equation of state)."
+    solver: Literal["wcsph", "dfsph"] = param(
+        "wcsph",
+        "SPH method: wcsph (weakly compressible, Tait equation of state) | dfsph (divergence-free"
+        " SPH, Bender & Koschier 2017: pressure solvers, steps bounded by the flow speed).",
     )
     rest_density: float = param(1000.0, "Rest density rho_0, kg/m^3.", gt=0.0)
     smoothing_ratio: float = param(
@@ -325,8 +327,9 @@ class SPHConfig:
     boundary_pressure: Literal["adami", "mirror", "akinci"] = param(
         "adami",
         "Pressure of boundary particles: adami = fluid pressure around it extrapolated "
-        "hydrostatically (Adami 2012); mirror = p_i (not energy-conserving); akinci = Akinci "
-        "2012's single p_i/rho_i^2 term (conservative, but fluid crowds the walls).",
+        "hydrostatically (Adami 2012; dfsph: the first wall layer's own pressure, solved with the"
+        " fluid's); mirror = p_i (not energy-conserving; wcsph only); akinci = Akinci 2012's "
+        "single p_i/rho_i^2 term (conservative, but fluid crowds the walls).",
     )
     boundary_layers: int = param(
         0, "Wall thickness in particle layers; 0 = ceil(smoothing_ratio) (full support).", ge=0
@@ -360,6 +363,30 @@ class SPHConfig:
     max_failures: int = param(8, "Guard failures (rollback + halve dt) before giving up.", ge=0)
     compile: bool = param(
         False, "Run the pair passes and the neighbor search through torch.compile (falls back)."
+    )
+    dfsph_cfl: float = param(
+        0.2,
+        "DFSPH: CFL factor in dt <= dfsph_cfl h' / v_max (no speed of sound; 0.2 = SPlisHSPlasH's"
+        " 0.5 * 0.4 * diameter at h' = spacing).",
+        gt=0.0, le=1.0,
+    )
+    dfsph_dt_max: float = param(
+        0.005, "DFSPH: largest time step, s (also below dt_max; SPlisHSPlasH's 5 ms).", gt=0.0
+    )
+    dfsph_density_error: float = param(
+        1e-4,
+        "DFSPH density solver: iterates until the mean predicted compression rho*/rho_0 - 1 is at "
+        "most this (1e-4 = 0.01 %, SPlisHSPlasH's).",
+        gt=0.0,
+    )
+    dfsph_divergence_error: float = param(
+        1e-3,
+        "DFSPH divergence-free solver: iterates until the mean compression rate times dt is at "
+        "most this (1e-3 = 0.1 % per step, SPlisHSPlasH's).",
+        gt=0.0,
+    )
+    dfsph_max_iterations: int = param(
+        100, "DFSPH: most conjugate-gradient iterations of each solver per step.", ge=1
     )
 
 

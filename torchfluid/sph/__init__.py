@@ -1,4 +1,4 @@
-"""SPH engine: kernels, cell-list neighbor search, particle state, WCSPH with boundaries.
+"""SPH engine: kernels, cell-list neighbor search, particle state, WCSPH and DFSPH with boundaries.
 
 The public names are re-exported here::
 
@@ -6,6 +6,7 @@ The public names are re-exported here::
 """
 
 from torchfluid.sph.boundary import boundary_volumes, box_boundary_particles
+from torchfluid.sph.dfsph import DFSPHSolver
 from torchfluid.sph.kernels import (
     cubic_spline,
     cubic_spline_grad,
@@ -31,14 +32,17 @@ from torchfluid.sph.solver import (
     WCSPHSolver,
     tait_pressure,
 )
+from torchfluid.sph.solvers import SOLVERS, make_solver
 from torchfluid.sph.state import FluidState, lattice_block, lattice_counts
 
 __all__ = [
     "Box",
+    "DFSPHSolver",
     "ExternalAcceleration",
     "FluidState",
     "NeighborList",
     "NeighborListOverflow",
+    "SOLVERS",
     "StepCache",
     "StepStats",
     "WCSPHSolver",
@@ -53,6 +57,7 @@ __all__ = [
     "kernel_constant",
     "lattice_block",
     "lattice_counts",
+    "make_solver",
     "minimum_image",
     "neighbor_pairs",
     "tait_pressure",

@@ -99,6 +99,8 @@ class StepStats:
         rollbacks: guard failures in this step (each one halved dt).
         rebuilt: whether the neighbor list was rebuilt.
         failure: the last guard failure of this step, or "" when none.
+        pressure_iterations: sweeps of a pressure solver in this step (0: WCSPH has none).
+        divergence_iterations: sweeps of a divergence-free solver in this step (0: none).
     """
 
     step: int
@@ -112,6 +114,8 @@ class StepStats:
     rollbacks: int
     rebuilt: bool
     failure: str = ""
+    pressure_iterations: int = 0
+    divergence_iterations: int = 0
 
 
 @dataclass(frozen=True, eq=False)
@@ -156,6 +160,10 @@ class StepCache:
         velocities: (N, d) the velocities that the next two fields belong to, or None.
         velocity_columns: (d, N) ``velocities`` by axis, or None.
         max_speed: the largest speed of ``velocities`` as the guard measured it (m/s), or None.
+        pressure_tables: what a pressure solver derived at ``positions`` (DFSPH's
+            :class:`~torchfluid.sph.dfsph.PressureTables`), or None.
+        stiffness: per-particle values a pressure solver carries to the next step (DFSPH's
+            warm start: ``(kappa dt^2, kappa_v dt, dt)``), or None.
     """
 
     positions: Tensor
@@ -171,6 +179,8 @@ class StepCache:
     velocities: Tensor | None = None
     velocity_columns: Tensor | None = None
     max_speed: float | None = None
+    pressure_tables: object | None = None
+    stiffness: tuple[Tensor, Tensor, float] | None = None
 
 
 def columns(t: Tensor) -> Tensor:

@@ -4,7 +4,7 @@ Example:
     >>> from torchfluid.config import SPHConfig
     >>> solver = make_solver((0.0, 0.0), (0.2, 0.2), 0.02, SPHConfig(periodic=False))
     >>> type(solver).__name__, sorted(SOLVERS)
-    ('WCSPHSolver', ['wcsph'])
+    ('WCSPHSolver', ['dfsph', 'wcsph'])
 """
 
 from __future__ import annotations
@@ -13,10 +13,11 @@ from collections.abc import Sequence
 from typing import Any
 
 from torchfluid.config import SPHConfig
+from torchfluid.sph.dfsph import DFSPHSolver
 from torchfluid.sph.solver import WCSPHSolver
 
 #: ``sph.solver`` -> solver class (each takes WCSPHSolver's arguments and has its step API).
-SOLVERS: dict[str, type[WCSPHSolver]] = {"wcsph": WCSPHSolver}
+SOLVERS: dict[str, type[WCSPHSolver]] = {"wcsph": WCSPHSolver, "dfsph": DFSPHSolver}
 
 
 def make_solver(
