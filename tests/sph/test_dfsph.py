@@ -8,8 +8,10 @@ from dataclasses import replace
 import pytest
 import torch
 
-from torchfluid.config import SPHConfig
+from torchfluid.config import Config, FluidConfig, SPHConfig
 from torchfluid.errors import SimulationDiverged
+from torchfluid.guidance.fluid import block_from_config
+from torchfluid.guidance.fluid import make_solver as guided_solver
 from torchfluid.sph import validate
 from torchfluid.sph.dfsph import DFSPHSolver
 from torchfluid.sph.solver import WCSPHSolver
@@ -151,3 +153,22 @@ def test_dam_break_quick_against_splishsplash_dfsph():
     # a / 16 against the peer's a / 40 (measured: max 5.5 %; the criterion, 3 %, is at a / 40)
     assert max(checked) < 0.07
     assert out["steps"] < 400
+
+
+def test_the_guided_stage_builds_dfsph_from_the_config_and_its_forces_act():
+    cfg = Config(sph=replace(SPHConfig(), solver="dfsph"),
+                 fluid=replace(FluidConfig(), spacing=0.02, depth=0.1))
+    block = block_from_config(cfg, 0.2, 0.2)
+    solver = guided_solver(block, cfg, CPU)
+    assert isinstance(solver, DFSPHSolver) and solver.box.periodic[0]
+    state, cache, _ = solver.advance(solver.initial_state(block.lattice()), 0.1)
+    top = float(state.positions[:, -1].max())
+    # a traction that lifts the particles near x = 0 (guidance forces enter the prediction)
+    lift = lambda s, r: torch.where(  # noqa: E731
+        (s.positions[:, :1] < 0.05), torch.tensor([0.0, 0.0, 20.0]), torch.zeros(3)
+    )
+    state, cache, stats = solver.advance(state, 0.05, dt_max=0.001, external_acceleration=lift,
+                                         cache=cache)
+    lifted = state.positions[:, 0] < 0.05
+    assert float(state.positions[lifted, -1].max()) > top + 0.005
+    assert max(s.density_error for s in stats) < 0.01 and all(s.dt <= 0.001 for s in stats)

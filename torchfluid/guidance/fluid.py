@@ -12,6 +12,7 @@ from torchfluid.config import Config, GuidanceConfig
 from torchfluid.errors import ConfigError
 from torchfluid.sph.neighbors import Box
 from torchfluid.sph.solver import ExternalAcceleration, StepCache, WCSPHSolver
+from torchfluid.sph.solvers import make_solver as make_sph_solver
 from torchfluid.sph.state import FluidState, lattice_block
 from torchfluid.surface import SURFACE_LEVEL, surface_height
 
@@ -239,6 +240,9 @@ def block_from_config(cfg: Config, extent_x: float, extent_y: float) -> FluidBlo
 
 
 def make_solver(block: FluidBlock, cfg: Config, device: torch.device) -> WCSPHSolver:
-    """The WCSPH solver of a fluid block (tank walls, or periodic sides for open water)."""
+    """The solver ``cfg.sph.solver`` names for a fluid block (tank walls, or periodic sides for
+    open water); the guidance forces enter its step as the external acceleration."""
     b = block
-    return WCSPHSolver(b.box.lo, b.box.hi, b.spacing, cfg.sph, device=device, fluid_height=b.depth)
+    return make_sph_solver(
+        b.box.lo, b.box.hi, b.spacing, cfg.sph, device=device, fluid_height=b.depth
+    )
