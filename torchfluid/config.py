@@ -329,7 +329,7 @@ class SPHConfig:
         "Pressure of boundary particles: adami = fluid pressure around it extrapolated "
         "hydrostatically (Adami 2012; dfsph: the first wall layer's own pressure, solved with the"
         " fluid's); mirror = p_i (not energy-conserving; wcsph only); akinci = Akinci 2012's "
-        "single p_i/rho_i^2 term (conservative, but fluid crowds the walls).",
+        "single p_i/rho_i^2 term (conservative, but fluid crowds the walls; wcsph only).",
     )
     boundary_layers: int = param(
         0, "Wall thickness in particle layers; 0 = ceil(smoothing_ratio) (full support).", ge=0

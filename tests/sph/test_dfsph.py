@@ -44,20 +44,20 @@ def test_registered_and_built_from_the_config():
     assert isinstance(make_solver((0.0, 0.0), (0.1, 0.2), 0.01, CFG), DFSPHSolver)
     wcsph = make_solver((0.0, 0.0), (0.1, 0.2), 0.01, replace(CFG, solver="wcsph"))
     assert type(wcsph) is WCSPHSolver
-    with pytest.raises(ValueError, match="mirror"):
-        DFSPHSolver((0.0, 0.0), (0.1, 0.2), 0.01, replace(CFG, boundary_pressure="mirror"))
+    for walls in ("mirror", "akinci"):
+        with pytest.raises(ValueError, match=walls):
+            DFSPHSolver((0.0, 0.0), (0.1, 0.2), 0.01, replace(CFG, boundary_pressure=walls))
 
 
-@pytest.mark.parametrize("walls", ["adami", "akinci"])
-def test_the_system_is_symmetric_and_alpha_is_its_inverse_diagonal(walls):
-    # a small tank in float64: fluid (and first-layer wall) unknowns
-    solver, state = _column(replace(CFG, boundary_pressure=walls), 0.04, 0.04, dtype=torch.float64)
+def test_the_system_is_symmetric_and_alpha_is_its_inverse_diagonal():
+    # a small tank in float64: fluid and first-layer wall unknowns
+    solver, state = _column(CFG, 0.04, 0.04, dtype=torch.float64)
     a, alpha = _system(solver, state)
     n = state.n
-    assert a.shape[0] == (n + solver.n_boundary if walls == "adami" else n)
+    assert a.shape[0] == n + solver.n_boundary
     assert torch.allclose(a, a.T, rtol=0, atol=1e-9 * float(a.abs().max()))  # J J^T
     used = alpha > 0
-    assert int(used[:n].sum()) == n and (walls == "akinci" or int(used[n:].sum()) > 0)
+    assert int(used[:n].sum()) == n and int(used[n:].sum()) > 0
     diagonal = torch.diagonal(a)[used] * alpha[used]
     assert torch.allclose(diagonal, torch.ones_like(diagonal), atol=1e-9)
     assert float(torch.linalg.eigvalsh(a).min()) > -1e-9 * float(a.abs().max())  # semi-definite

@@ -28,13 +28,14 @@ DFSPH factor ``alpha_i = 1 / (|sum_j V_j grad W_ij|^2 + sum_f |V_f grad W_if|^2)
 of its diagonal), on the set of compressed or pressurised particles, which is updated until no
 pressure is negative (a linear complementarity problem: the fluid resists compression only).
 
-With ``sph.boundary_pressure = "adami"`` (the default) the wall particles of the first layer
-carry pressures of their own, solved with the fluid's: each constrains the fluid around it to
-be no denser than the rest lattice (``1 + sum_f V_f (W_bf - W_bf at rest) <= 1``) and pushes
-with ``-V_f kappa_b grad W_ib``. A fluid-wall pair then pushes with both pressures like a fluid
-pair, and the hydrostatic pressure holds down to the floor (Adami et al.'s aim, here solved
-instead of extrapolated). With ``"akinci"`` (SPlisHSPlasH's walls) only the particle's own
-pressure pushes, and the layer next to a wall carries about twice the pressure around it.
+The wall particles of the first layer carry pressures of their own (``sph.boundary_pressure
+= "adami"``, the default and the only choice here), solved with the fluid's: each constrains
+the fluid around it to be no denser than the rest lattice (``1 + sum_f V_f (W_bf - W_bf at
+rest) <= 1``) and pushes with ``-V_f kappa_b grad W_ib``. A fluid-wall pair then pushes with
+both pressures like a fluid pair, and the hydrostatic pressure holds down to the floor (Adami et
+al.'s aim, here solved instead of extrapolated). With the particle's own pressure alone against
+a wall (Akinci's term, SPlisHSPlasH's walls) the fluid crowds the walls: the layer next to the
+floor carries +66 % in the 2D column, and the 3D column does not settle.
 
 ``V_j = m_j / rho_0`` is the rest volume of a fluid particle and the Akinci volume ``psi_b /
 rho_0`` of a wall particle. Both solvers start from :data:`WARM_START` of the previous step's
@@ -214,13 +215,15 @@ class DFSPHSolver(WCSPHSolver):
         self.density_tolerance = float(cfg.dfsph_density_error)
         self.divergence_tolerance = float(cfg.dfsph_divergence_error)
         self.max_iterations = int(cfg.dfsph_max_iterations)
-        if cfg.boundary_pressure == "mirror":
+        if cfg.boundary_pressure != "adami":
             raise ValueError(
-                "sph.boundary_pressure = mirror does not suit sph.solver = dfsph (its wall force "
-                "is not the gradient of the density constraint); use adami or akinci"
+                f"sph.boundary_pressure = {cfg.boundary_pressure} does not suit sph.solver = "
+                "dfsph: mirror's wall force is not the gradient of the density constraint, and "
+                "with akinci's the fluid crowds the walls (the 3D column of the hydrostatic "
+                "check did not settle: 1.7 m/s, pressure +65 %); use adami"
             )
         #: wall particles carry their own pressure, solved with the fluid's
-        self.wall_pressure = cfg.boundary_pressure == "adami" and self.n_boundary > 0
+        self.wall_pressure = self.n_boundary > 0
         self._min_diagonal = MIN_DIAGONAL / self.spacing**2
         self._min_wall_diagonal = MIN_WALL_DIAGONAL / self.spacing**2
         self._n_wall_unknowns = self.n_boundary if self.wall_pressure else 0
