@@ -162,8 +162,9 @@ class StepCache:
         max_speed: the largest speed of ``velocities`` as the guard measured it (m/s), or None.
         pressure_tables: what a pressure solver derived at ``positions`` (DFSPH's
             :class:`~torchfluid.sph.dfsph.PressureTables`), or None.
-        stiffness: per-particle values a pressure solver carries to the next step (DFSPH's
-            warm start: ``(kappa dt^2, kappa_v dt, dt)``), or None.
+        stiffness: per-unknown values a pressure solver carries to the next step (DFSPH's
+            warm start ``(kappa, kappa_v dt, dt)``: the density solver's pressures, the
+            divergence solver's impulses and the step), or None.
     """
 
     positions: Tensor
