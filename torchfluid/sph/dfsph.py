@@ -298,7 +298,10 @@ class DFSPHSolver(WCSPHSolver):
             # per particle, whatever the positions
             if cache.stiffness[0].shape[0] == state.n + self._n_wall_unknowns:
                 warm = cache.stiffness
-        rho, cache = self._state_densities(state, cache)
+        rho, cache = self._state_densities(
+            state, cache, dt, min(cfg.dt_max if dt_max is None else float(dt_max),
+                                  cfg.dfsph_dt_max)
+        )
         cache, tables = self._with_tables(cache)
         kappa_warm = None if warm is None else WARM_START * warm[0]
         accel = self._nonpressure(state, rho, external_acceleration, cache)
@@ -331,7 +334,7 @@ class DFSPHSolver(WCSPHSolver):
                 v_star, rho, start, tables, dt, kappa_warm, min(1.0, dt / full_step)
             )
             new_x = wrap_positions(state.positions + dt * v_star, self.box)
-            failure, speed, err, count, checked = self._check_step(new_x, v_star, start)
+            failure, speed, err, count, checked = self._check_step(new_x, v_star, start, dt)
             if checked is not None:
                 cache = checked
             if not failure:
