@@ -15,10 +15,21 @@ from torchfluid.sph.bench import bench_sph, bench_threads, pays_from
 def test_bench_quick_structure():
     out = bench_sph(True, torch.device("cpu"))
     rows = out["particle_steps_per_s"]
-    assert [r["particles"] for r in rows] == [512, 2048]
+    assert [(r["scene"], r["particles"]) for r in rows] == [
+        ("resting", 512), ("resting", 2048), ("dam_break", 512)
+    ]
     assert all(r["particle_steps_per_s"] > 0 for r in rows)
     assert all(r["particle_steps_per_s_median_step"] > 0 for r in rows)
+    assert all(r["rebuilds_during_timing"] >= 0 for r in rows)
+    resting, dam = (
+        next(r for r in out["results"] if r["scene"] == s and r["particles"] == 512)
+        for s in ("resting", "dam_break")
+    )
+    # the dam break's tank is three columns long and two high: more wall than the block's
+    assert dam["boundary_particles"] > 2 * resting["boundary_particles"]
+    assert out["dam_break_warmup_s"] > 0
     assert out["scaling_exponent"] is not None
+    assert "dam_break_eager_1_threads" in out["scaling_exponents"]
     assert out["brute_force"]["cell_list_over_brute_force"] > 0
     assert all(r["rebuild_ms"] > 0 and r["mean_neighbors_within_h"] > 20 for r in out["results"])
     json.dumps(out)

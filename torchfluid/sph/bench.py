@@ -1,14 +1,19 @@
 """Throughput benchmark of the SPH engine: ``torchfluid bench sph [--quick] [--json FILE]``.
 
-A 3D block of fluid at rest in a tank of the same footprint (spacing 1 cm, ``smoothing_ratio`` 2:
-about 30 neighbors within h, 57 in the Verlet list with the default skin), float32. For each size
-and execution mode (``compiled`` = ``sph.compile``, ``eager``) it measures:
+Two 3D scenes (spacing 1 cm, ``smoothing_ratio`` 2: about 30 neighbors within h, 57 in the
+Verlet list with the default skin), float32: ``resting``, a block of fluid at rest in a tank of
+the same footprint (16k, 64k, 256k particles), and ``dam_break``, a moving fluid: the column of
+:func:`dam_break_solver` timed from :data:`DAM_BREAK_WARMUP_S` into its collapse, where its
+Verlet lists are rebuilt as it flows (1.6k, 16k, 64k particles; 1.6k is the Quickstart's size,
+where a step's fixed cost decides). For each scene, size and execution mode (``compiled`` =
+``sph.compile``, ``eager``) it measures:
 
 * ``particle_steps_per_s``: fluid particles x steps / wall time over the timed steps (adaptive dt,
   neighbor rebuilds included as they happen), after warm-up steps (compilation, first build);
 * ``step_ms_median``: median wall time of one step, and ``particle_steps_per_s_median_step``, the
   throughput it stands for (robust to the odd slow step of a shared machine);
-* ``rebuild_ms``: median time to build the fluid + boundary Verlet list from scratch;
+* ``rebuild_ms``: median time to build the fluid + boundary Verlet list from scratch, and
+  ``rebuilds_during_timing``, the rebuilds the timed steps made (none for the resting block);
 * the scaling exponent ``b`` of ``step time ~ N^b`` across the sizes (1 = linear);
 * in the same run, an O(N^2) brute-force neighbor search driving the same solver at small N, and
   the ratio of the cell-list throughput to it.
@@ -98,6 +103,21 @@ def dam_break_solver(
 
 #: The scenes of ``bench sph`` and ``bench threads``: a block at rest, and a dam break.
 SCENES = {"resting": block_solver, "dam_break": dam_break_solver}
+#: Simulated seconds a dam break of ``bench sph`` and ``bench peers`` runs before it is timed:
+#: the column is collapsing and its neighbour lists are rebuilt as it flows.
+DAM_BREAK_WARMUP_S = 0.03
+
+
+def collapsing_dam_break(
+    shape: tuple[int, int, int], device: torch.device, seconds: float = DAM_BREAK_WARMUP_S
+) -> Any:
+    """The state of the dam break of ``shape`` after ``seconds`` of its collapse (eager solver,
+    adaptive dt): the moving fluid that the timed steps start from."""
+    solver, state = dam_break_solver(shape, device, compile=False)
+    cache = None
+    while state.time < seconds:
+        state, cache, _ = solver.step(state, cache)
+    return state
 
 
 def _sync(device: torch.device) -> None:
@@ -241,33 +261,52 @@ def bench_threads(quick: bool, device: torch.device) -> dict[str, Any]:
     }
 
 
+#: ``bench sph``'s fluid shapes per scene (full size): the resting block at 16k, 64k and 256k;
+#: the dam break at 1.6k (the Quickstart's size, where a step's fixed cost decides), 16k, 64k.
+SPH_SHAPES = {
+    "resting": [(32, 32, 16), (64, 32, 32), (64, 64, 64)],
+    "dam_break": [(16, 10, 10), (32, 32, 16), (64, 32, 32)],
+}
+#: The same at ``--quick``.
+SPH_SHAPES_QUICK = {"resting": [(8, 8, 8), (16, 16, 8)], "dam_break": [(8, 8, 8)]}
+
+
 @benchmark("sph")
 def bench_sph(quick: bool, device: torch.device) -> dict[str, Any]:
     """Steady-state throughput, rebuild time, scaling and a brute-force ratio (see module doc)."""
     start = time.perf_counter()
-    shapes = [(8, 8, 8), (16, 16, 8)] if quick else [(32, 32, 16), (64, 32, 32), (64, 64, 64)]
+    shapes = SPH_SHAPES_QUICK if quick else SPH_SHAPES
     modes = ["eager"] if quick or not compile_available() else ["compiled", "eager"]
     warmup, steps = (2, 4) if quick else (4, 20)
     threads_default = torch.get_num_threads()
     thread_counts = [1] if quick or device.type != "cpu" else sorted({1, threads_default})
     load_before = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     results: list[dict[str, Any]] = []
+    # every mode times the dam break from the same collapsing state (one eager warm-up)
+    moving = {
+        shape: collapsing_dam_break(shape, device, 0.002 if quick else DAM_BREAK_WARMUP_S)
+        for shape in shapes["dam_break"]
+    }
     try:
         for mode in modes:
             # eager is the fallback path: measured single-threaded only
             for threads in thread_counts if mode == modes[0] else [1]:
                 if device.type == "cpu":
                     torch.set_num_threads(threads)
-                for shape in shapes:
-                    n = math.prod(shape)
-                    n_steps = steps if n <= 70_000 or mode == "compiled" else max(4, steps // 3)
-                    solver, state = block_solver(shape, device, compile=mode == "compiled")
-                    row = _run(solver, state, warmup, n_steps, device)
-                    final = row.pop("state")
-                    row["rebuild_ms"] = _rebuild_ms(solver, final.positions, 3, device)
-                    row["mode"] = mode
-                    row["threads"] = torch.get_num_threads()
-                    results.append(row)
+                for scene, make in SCENES.items():
+                    for shape in shapes[scene]:
+                        n = math.prod(shape)
+                        n_steps = steps if n <= 70_000 or mode == "compiled" else max(4, steps // 3)
+                        solver, state = make(shape, device, compile=mode == "compiled")
+                        if scene == "dam_break":
+                            state = moving[shape]
+                        row = _run(solver, state, warmup, n_steps, device)
+                        final = row.pop("state")
+                        row["rebuild_ms"] = _rebuild_ms(solver, final.positions, 3, device)
+                        row["scene"] = scene
+                        row["mode"] = mode
+                        row["threads"] = torch.get_num_threads()
+                        results.append(row)
         if device.type == "cpu":
             torch.set_num_threads(1)
         # brute-force reference at small N, same run
@@ -283,16 +322,23 @@ def bench_sph(quick: bool, device: torch.device) -> dict[str, Any]:
         torch.set_num_threads(threads_default)
     main_mode = modes[0]
     main_threads = max(thread_counts)
+    main_mode = modes[0]
+    main_threads = max(thread_counts)
     main = [r for r in results if r["mode"] == main_mode and r["threads"] == main_threads]
     one = [r for r in results if r["mode"] == main_mode and r["threads"] == 1]
-    at_64k = [r for r in main if 60_000 <= r["particles"] <= 70_000]
+
+    def at_64k(scene: str) -> dict[str, Any] | None:
+        rows = [r for r in main if r["scene"] == scene and 60_000 <= r["particles"] <= 70_000]
+        return rows[0] if rows else None
 
     def table(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         return [
             {
+                "scene": r["scene"],
                 "particles": r["particles"],
                 "particle_steps_per_s": r["particle_steps_per_s"],
                 "particle_steps_per_s_median_step": r["particle_steps_per_s_median_step"],
+                "rebuilds_during_timing": r["rebuilds_during_timing"],
                 "mode": r["mode"],
                 "threads": r["threads"],
             }
@@ -300,23 +346,31 @@ def bench_sph(quick: bool, device: torch.device) -> dict[str, Any]:
         ]
 
     exponents = {}
-    for m in modes:
-        for t in thread_counts:
-            rows = [r for r in results if r["mode"] == m and r["threads"] == t]
-            if rows:
-                exponents[f"{m}_{t}_threads"] = _exponent(rows)
+    for scene in SCENES:
+        for m in modes:
+            for t in thread_counts:
+                rows = [r for r in results
+                        if r["scene"] == scene and r["mode"] == m and r["threads"] == t]
+                if rows:
+                    exponents[f"{scene}_{m}_{t}_threads"] = _exponent(rows)
+    resting, dam_64k = at_64k("resting"), at_64k("dam_break")
     return {
         "particle_steps_per_s": table(main),
         "mode": main_mode,
         "threads": main_threads,
         "particle_steps_per_s_1_thread": table(one),
-        "scaling_exponent": _exponent(main),
+        "scaling_exponent": _exponent([r for r in main if r["scene"] == "resting"]),
         "scaling_exponents": exponents,
-        "rebuild_ms_64k": at_64k[0]["rebuild_ms"] if at_64k else None,
-        "particle_steps_per_s_64k": at_64k[0]["particle_steps_per_s"] if at_64k else None,
+        "rebuild_ms_64k": resting["rebuild_ms"] if resting else None,
+        "particle_steps_per_s_64k": resting["particle_steps_per_s"] if resting else None,
         "particle_steps_per_s_64k_median_step": (
-            at_64k[0]["particle_steps_per_s_median_step"] if at_64k else None
+            resting["particle_steps_per_s_median_step"] if resting else None
         ),
+        "dam_break_64k": None if dam_64k is None else {
+            k: dam_64k[k] for k in ("particle_steps_per_s", "particle_steps_per_s_median_step",
+                                    "rebuild_ms", "rebuilds_during_timing", "steps")
+        },
+        "dam_break_warmup_s": 0.002 if quick else DAM_BREAK_WARMUP_S,
         "goal_particle_steps_per_s_64k": 1.5e6,
         "goal_rebuild_ms_64k": 50.0,
         "brute_force": {
