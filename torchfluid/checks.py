@@ -25,6 +25,7 @@ BENCHMARKS: dict[str, CheckFn] = {}
 CHECK_MODULES = (
     "torchfluid.sph.validate",
     "torchfluid.sph.bench",
+    "torchfluid.sph.peers.bench",
     "torchfluid.heightfield.bench",
     "torchfluid.render.bench",
     "torchfluid.bench",

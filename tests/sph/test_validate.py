@@ -19,7 +19,7 @@ CPU = torch.device("cpu")
 def test_validations_are_registered():
     checks.load_all()
     assert {"neighbors", "hydrostatic", "dam-break"} <= set(checks.VALIDATIONS)
-    assert "sph" in checks.BENCHMARKS
+    assert {"sph", "peers"} <= set(checks.BENCHMARKS)
 
 
 @pytest.mark.slow

@@ -1,0 +1,1 @@
+"""Peer benchmarks: torchfluid against other SPH codes on one scene (``torchfluid bench peers``)."""
