@@ -41,9 +41,10 @@ def test_splishsplash_scene_matches_the_scene():
     assert config["simulationMethod"] == 0 and config["boundaryHandlingMethod"] == 0
     assert config["cflMethod"] == 0 and config["timeStepSize"] == scene["dt"]  # fixed dt
     assert config["WCSPH"]["stiffness"] == pytest.approx(1000 * scene["sound_speed"] ** 2 / 7)
-    # y is up in SPlisHSPlasH: the block (6, 4, 5) is one spacing larger along each side
+    # y is up in SPlisHSPlasH; the block (6, 4, 5) and the tank are one spacing larger along
+    # each side (its boundary particles lie on the walls)
     assert f["FluidBlocks"][0]["end"] == [0.07, 0.06, 0.05]
-    assert f["RigidBodies"][0]["scale"] == [0.18, 0.1, 0.04]
+    assert f["RigidBodies"][0]["scale"] == pytest.approx([0.19, 0.11, 0.05])
 
 
 def _fake_peer(tmp_path, body: str) -> env.Peer:
@@ -59,13 +60,14 @@ def test_peer_process_speaks_the_protocol_among_other_output(tmp_path):
         import time
         from worker import serve
         print("a peer's own chatter")
-        serve(lambda n: time.sleep(0.001 * n), {"particles": 8, "boundary_particles": 0,
-                                                "threads": 1})
+        serve(lambda n: time.sleep(0.001 * n), lambda: 0.5,
+              {"particles": 8, "boundary_particles": 0, "threads": 1})
     """)
     proc = bench.PeerProcess(peer, peer_scene((2, 2, 2), 0))
     try:
         assert proc.info["ready"] and proc.info["particles"] == 8
         assert proc.seconds(5) >= 0.005
+        assert proc.max_speed == 0.5
     finally:
         proc.close()
 
@@ -109,6 +111,7 @@ def test_bench_reports_torchfluid_when_no_peer_is_available(monkeypatch, caplog)
         out = bench.bench_peers(True, torch.device("cpu"))
     assert [r["code"] for r in out["rows"]] == ["torchfluid"]
     assert out["rows"][0]["particle_steps_per_s"] > 0
+    assert 0 <= out["rows"][0]["max_speed_m_s"] < 5
     assert set(out["unavailable"]) == {"warp", "splishsplash"}
     assert out["ratios"][0]["met"] is None
     messages = [r.getMessage() for r in caplog.records if "unavailable" in r.getMessage()]

@@ -63,6 +63,7 @@ class PeerProcess:
 
     def __init__(self, peer: Peer, scene: PeerScene) -> None:
         self.name = peer.name
+        self.max_speed: float | None = None
         self._lines: queue.Queue[str | None] = queue.Queue()
         self._tail: list[str] = []
         self._proc = subprocess.Popen(
@@ -96,13 +97,15 @@ class PeerProcess:
                 self._tail = [*self._tail[-20:], line.strip()]
 
     def seconds(self, steps: int) -> float:
-        """Wall seconds of ``steps`` steps."""
+        """Wall seconds of ``steps`` steps (and :attr:`max_speed` after them)."""
         try:
             self._proc.stdin.write(f"steps {steps}\n")
             self._proc.stdin.flush()
         except OSError as exc:
             raise PeerError(f"{self.name}: {exc}") from None
-        return self._answer(ROUND_TIMEOUT_S)["seconds"]
+        got = self._answer(ROUND_TIMEOUT_S)
+        self.max_speed = got["max_speed"]
+        return got["seconds"]
 
     def close(self) -> None:
         if self._proc.poll() is None:
@@ -128,6 +131,7 @@ class TorchfluidRun:
         self.choice = choose_threads(self.state.n, available_cores(), busy, "auto", env)
         self.cache = None
         self.rebuilds = 0
+        self.max_speed: float | None = None
         self._steps(scene.warmup_steps)
         self.rebuilds = 0
         self.info = {"particles": self.state.n, "boundary_particles": self.solver.n_boundary,
@@ -142,7 +146,9 @@ class TorchfluidRun:
     def seconds(self, steps: int) -> float:
         start = time.perf_counter()
         self._steps(steps)
-        return time.perf_counter() - start
+        seconds = time.perf_counter() - start
+        self.max_speed = float(self.state.velocities.norm(dim=1).max())
+        return seconds
 
     def close(self) -> None:
         pass
@@ -231,6 +237,7 @@ def bench_peers(quick: bool, device: torch.device) -> dict[str, Any]:
             "threads": run.info["threads"],
             "particle_steps_per_s": statistics.median(n * steps[label] / t for t in times),
             "particle_steps_per_s_all": [n * steps[label] / t for t in times],
+            "max_speed_m_s": run.max_speed,
             **({"rebuilds_during_timing": run.rebuilds, "threads_reason": run.info[
                 "threads_reason"]} if code == "torchfluid" else {}),
         })

@@ -11,6 +11,7 @@ axes are x, y up, z; the scene's z is its y. Speaks :mod:`worker`'s protocol.
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 import tempfile
@@ -24,11 +25,12 @@ def scene_file(scene: dict, box_mesh: str) -> dict:
     """The SPlisHSPlasH scene (its JSON format) of ``scene``; ``box_mesh`` is the unit cube's
     mesh file (SPlisHSPlasH's own ``UnitBox.obj``), which, inverted, makes the tank.
 
-    The fluid block sampler of SPlisHSPlasH (mode 0) puts ``round(L / d) - 1`` particles along a
-    side of length L, the first one a spacing d in from the block's corner: a block one spacing
-    larger than the fluid, starting at the tank's corner, gives the scene's particle count with
-    the first layer a spacing from the walls (SPlisHSPlasH's usual gap before its boundary
-    particles), where torchfluid's sits half a spacing in.
+    SPlisHSPlasH's boundary particles lie on the walls, torchfluid's half a spacing and more
+    outside them; so here the tank is one spacing larger along each axis and the fluid starts
+    one spacing in, which puts the fluid's nearest boundary particles one spacing away in both
+    codes. (Its block sampler, mode 0, puts ``round(L / d) - 1`` particles along a side of
+    length L, the first a spacing in from the corner: a block one spacing larger than the
+    fluid gives the scene's count.)
 
     Example:
         >>> s = {"shape": [2, 3, 4], "spacing": 0.01, "support_radius": 0.02,
@@ -37,10 +39,12 @@ def scene_file(scene: dict, box_mesh: str) -> dict:
         >>> f = scene_file(s, "UnitBox.obj")
         >>> f["Configuration"]["particleRadius"], f["FluidBlocks"][0]["end"]
         (0.005, [0.03, 0.05, 0.04])
+        >>> [round(v, 9) for v in f["RigidBodies"][0]["scale"]]
+        [0.07, 0.09, 0.04]
     """
     d = scene["spacing"]
     nx, ny, nz = scene["shape"]
-    tx, ty, tz = scene["tank_hi"]
+    tx, ty, tz = (v + d for v in scene["tank_hi"])
     gamma = 7.0
     return {
         "Configuration": {
@@ -103,10 +107,16 @@ def main(scene: dict) -> None:
             for _ in range(n):
                 base.timeStepNoGUI()
 
+        fluid = sim.getFluidModel(0)
+
+        def max_speed() -> float:
+            return max(math.hypot(*fluid.getVelocity(i))
+                       for i in range(fluid.numActiveParticles()))
+
         step(max(0, scene["warmup_steps"] - 1))
         boundary = sum(sim.getBoundaryModel(i).numberOfParticles()
                        for i in range(sim.numberOfBoundaryModels()))
-        serve(step, {"particles": sim.getFluidModel(0).numActiveParticles(),
+        serve(step, max_speed, {"particles": fluid.numActiveParticles(),
                      "boundary_particles": boundary,
                      "threads": int(os.environ.get("OMP_NUM_THREADS", os.cpu_count() or 1))})
 

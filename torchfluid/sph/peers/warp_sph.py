@@ -61,7 +61,10 @@ def main(scene: dict) -> None:
 
         if scene["warmup_steps"]:
             step(scene["warmup_steps"])
-        serve(step, {"particles": ex.n, "boundary_particles": 0, "threads": 1,
+        def max_speed() -> float:
+            return float(np.linalg.norm(ex.v.numpy(), axis=1).max())
+
+        serve(step, max_speed, {"particles": ex.n, "boundary_particles": 0, "threads": 1,
                      "version": wp.config.version})
 
 

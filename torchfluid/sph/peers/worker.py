@@ -4,7 +4,9 @@ A peer script runs in the peers' own virtual environment, where torchfluid is no
 imports this file from its own folder. It sets its scene up, takes the warm-up steps, then
 answers on stdout, one line per request read on stdin:
 
-* ``steps N``: take N steps; answer ``{"seconds": wall time of the N steps, "steps": N}``;
+* ``steps N``: take N steps; answer ``{"seconds": wall time of the N steps, "steps": N,
+  "max_speed": the fastest fluid particle's speed after them, m/s}`` (a check that the fluid
+  stayed physical: a dam break of height H runs at about sqrt(2 g H) at most);
 * ``quit``: exit.
 
 Answers are JSON after :data:`MARKER`, so that whatever the peer itself prints (a timer, a log)
@@ -30,9 +32,12 @@ def answer(data: dict[str, Any]) -> None:
     sys.stdout.flush()
 
 
-def serve(step: Callable[[int], None], info: dict[str, Any]) -> None:
+def serve(
+    step: Callable[[int], None], max_speed: Callable[[], float], info: dict[str, Any]
+) -> None:
     """Announce ``info`` as ready, then time ``step(n)`` (which takes n steps and returns once
-    they are done) for every ``steps N`` request until ``quit`` or end of input."""
+    they are done) for every ``steps N`` request until ``quit`` or end of input; ``max_speed()``
+    is read after the timing."""
     answer({"ready": True, **info})
     for line in sys.stdin:
         words = line.split()
@@ -41,4 +46,5 @@ def serve(step: Callable[[int], None], info: dict[str, Any]) -> None:
         n = int(words[1])
         start = time.perf_counter()
         step(n)
-        answer({"seconds": time.perf_counter() - start, "steps": n})
+        seconds = time.perf_counter() - start
+        answer({"seconds": seconds, "steps": n, "max_speed": float(max_speed())})
