@@ -36,7 +36,7 @@ from torch import Tensor
 
 from torchfluid.checks import benchmark
 from torchfluid.config import SPHConfig
-from torchfluid.runtime import busy_cores
+from torchfluid.runtime import available_cores, busy_cores, choose_threads, cpu_threads
 from torchfluid.sph._compile import compile_available
 from torchfluid.sph.neighbors import (
     NeighborList,
@@ -112,11 +112,14 @@ def collapsing_dam_break(
     shape: tuple[int, int, int], device: torch.device, seconds: float = DAM_BREAK_WARMUP_S
 ) -> Any:
     """The state of the dam break of ``shape`` after ``seconds`` of its collapse (eager solver,
-    adaptive dt): the moving fluid that the timed steps start from."""
+    adaptive dt, the thread count a run would choose): the moving fluid that the timed steps
+    start from."""
     solver, state = dam_break_solver(shape, device, compile=False)
+    threads = choose_threads(state.n, available_cores(), busy_cores()).threads
     cache = None
-    while state.time < seconds:
-        state, cache, _ = solver.step(state, cache)
+    with cpu_threads(threads):
+        while state.time < seconds:
+            state, cache, _ = solver.step(state, cache)
     return state
 
 
