@@ -4,8 +4,8 @@
 Mueller et al. 2003: poly6 density, spiky pressure, viscosity Laplacian, a hash grid rebuilt
 every step, clamped walls, no boundary particles) with the example's kernels and step, and the
 scene's numbers in place of its demo's: the fluid block at the scene's lattice, support radius,
-mass, gravity, time step, stiffness ``c^2`` (the example's ``p = k (rho - rho_0)``) and viscosity.
-Warp's axes are x, y up, z; the scene's z is Warp's y. Speaks :mod:`worker`'s protocol.
+mass, gravity, time step, stiffness and viscosity. Warp's axes are x, y up, z; the scene's z is
+Warp's y. Speaks :mod:`worker`'s protocol.
 """
 
 from __future__ import annotations
@@ -37,6 +37,8 @@ def main(scene: dict) -> None:
         tank = scene["tank_hi"]
         ex.width, ex.height, ex.length = tank[0], tank[2], tank[1]
         ex.base_density = scene["rest_density"]
+        # the example's pressure p = k (rho - rho_0) pushes along +grad p (its demo runs far
+        # below its rest density, where every p < 0): k = -c^2 is the scene's stiffness
         ex.isotropic_exp = -scene["sound_speed"] ** 2
         ex.particle_mass = scene["rest_density"] * d**3
         ex.dt = scene["dt"]
