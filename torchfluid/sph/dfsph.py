@@ -67,7 +67,6 @@ from dataclasses import dataclass, replace
 import torch
 from torch import Tensor
 
-from torchfluid.errors import SimulationDiverged
 from torchfluid.sph._compile import maybe_compile
 from torchfluid.sph.kernels import cubic_spline, cubic_spline_grad_factor
 from torchfluid.sph.neighbors import minimum_image, neighbor_pairs, wrap_positions
@@ -209,6 +208,11 @@ class DFSPHSolver(WCSPHSolver):
         0.004
     """
 
+    divergence_advice = (
+        "Reduce sph.dt_max or sph.dfsph_cfl, lower sph.dfsph_density_error, or weaken the "
+        "external forces."
+    )
+
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         cfg = self.config
@@ -307,18 +311,7 @@ class DFSPHSolver(WCSPHSolver):
         accel = self._nonpressure(state, rho, external_acceleration, cache)
         vmax0, amax0 = self._max_speed_and_acceleration(state.velocities, accel, cache)
         bound = self.stable_dt(vmax0, amax0) if math.isfinite(vmax0 + amax0) else 0.0
-        dt_min_hit = False
-        if dt is None:
-            cap = cfg.dt_max if dt_max is None else float(dt_max)
-            if not cap > 0:
-                raise ValueError(f"dt_max must be > 0, got {dt_max}")
-            cap = min(cap, cfg.dfsph_dt_max)
-            dt = min(cap, bound)
-            if bound < cfg.dt_min:
-                dt, dt_min_hit = min(cfg.dt_min, cap), True
-        elif not (dt > 0 and math.isfinite(dt)):
-            raise ValueError(f"dt must be a finite number > 0, got {dt}")
-        dt0 = float(dt)
+        dt0, dt_min_hit = self._step_size(dt, dt_max, bound, cap=cfg.dfsph_dt_max)
         dt = dt0
         # the step the bounds allow: a shorter one (landing on a requested time, a halving, a
         # fixed dt) corrects the density error present at its start in proportion, so that the
@@ -342,12 +335,7 @@ class DFSPHSolver(WCSPHSolver):
             last_failure = failure
             rollbacks += 1
             if rollbacks > cfg.max_failures:
-                raise SimulationDiverged(
-                    f"SPH diverged at step {state.step + 1} (t = {state.time:.6g} s): {failure}; "
-                    f"rolled back {rollbacks - 1} times, halving dt from {dt0:.3g} s to "
-                    f"{dt:.3g} s (sph.max_failures = {cfg.max_failures}). Reduce sph.dt_max or "
-                    "sph.dfsph_cfl, lower sph.dfsph_density_error, or weaken the external forces."
-                )
+                raise self._diverged(state, failure, rollbacks, dt0, dt)
             dt *= 0.5  # a retry starts again from the step's input and its list
         rebuilt = cache.neighbors.builds != builds
         it_divergence = 0

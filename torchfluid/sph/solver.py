@@ -434,6 +434,11 @@ class WCSPHSolver:
         >>> round(solver.h, 6), round(solver.sound_speed, 2)
         (0.04, 19.81)
     """
+    #: What the error of a diverged step advises.
+    divergence_advice = (
+        "Reduce sph.dt_max or sph.cfl, raise sph.sound_speed, or weaken the external forces."
+    )
+
     def __init__(
         self,
         lo: Sequence[float],
@@ -691,17 +696,7 @@ class WCSPHSolver:
         accel, cache = self._acceleration(state, rho, external_acceleration, cache)
         vmax0, amax0 = self._max_speed_and_acceleration(state.velocities, accel, cache)
         bound = self.stable_dt(vmax0, amax0) if math.isfinite(vmax0 + amax0) else 0.0
-        dt_min_hit = False
-        if dt is None:
-            cap = cfg.dt_max if dt_max is None else float(dt_max)
-            if not cap > 0:
-                raise ValueError(f"dt_max must be > 0, got {dt_max}")
-            dt = min(cap, bound)
-            if bound < cfg.dt_min:
-                dt, dt_min_hit = min(cfg.dt_min, cap), True
-        elif not (dt > 0 and math.isfinite(dt)):
-            raise ValueError(f"dt must be a finite number > 0, got {dt}")
-        dt0 = float(dt)
+        dt0, dt_min_hit = self._step_size(dt, dt_max, bound)
         dt = dt0
         last_failure = ""
         rollbacks = 0
@@ -717,12 +712,7 @@ class WCSPHSolver:
             last_failure = failure
             rollbacks += 1
             if rollbacks > cfg.max_failures:
-                raise SimulationDiverged(
-                    f"SPH diverged at step {state.step + 1} (t = {state.time:.6g} s): {failure}; "
-                    f"rolled back {rollbacks - 1} times, halving dt from {dt0:.3g} s to "
-                    f"{dt:.3g} s (sph.max_failures = {cfg.max_failures}). Reduce sph.dt_max or "
-                    "sph.cfl, raise sph.sound_speed, or weaken the external forces."
-                )
+                raise self._diverged(state, failure, rollbacks, dt0, dt)
             dt *= 0.5
         rebuilt = cache.neighbors.builds != builds
         if cache.positions is new_x:
@@ -746,6 +736,36 @@ class WCSPHSolver:
             failure=last_failure,
         )
         return new_state, cache, stats
+
+    def _step_size(
+        self, dt: float | None, dt_max: float | None, bound: float, cap: float | None = None
+    ) -> tuple[float, bool]:
+        """The step a try starts from, and whether ``config.dt_min`` was hit: ``dt`` (checked)
+        when given, else ``min(dt_max, cap, bound)`` but at least ``dt_min``."""
+        cfg = self.config
+        if dt is not None:
+            if not (dt > 0 and math.isfinite(dt)):
+                raise ValueError(f"dt must be a finite number > 0, got {dt}")
+            return float(dt), False
+        limit = cfg.dt_max if dt_max is None else float(dt_max)
+        if not limit > 0:
+            raise ValueError(f"dt_max must be > 0, got {dt_max}")
+        if cap is not None:
+            limit = min(limit, cap)
+        if bound < cfg.dt_min:
+            return min(cfg.dt_min, limit), True
+        return min(limit, bound), False
+
+    def _diverged(
+        self, state: FluidState, failure: str, rollbacks: int, dt0: float, dt: float
+    ) -> SimulationDiverged:
+        """The error of a step whose guard failed ``config.max_failures + 1`` times in a row."""
+        return SimulationDiverged(
+            f"SPH diverged at step {state.step + 1} (t = {state.time:.6g} s): {failure}; "
+            f"rolled back {rollbacks - 1} times, halving dt from {dt0:.3g} s to "
+            f"{dt:.3g} s (sph.max_failures = {self.config.max_failures}). "
+            + self.divergence_advice
+        )
 
     def advance(
         self,
