@@ -52,11 +52,15 @@ SUMMARY_KEYS = (
 )
 
 
+#: Overrides that keep a benchmark's runs from writing what it does not read.
+QUIET_OUTPUTS = ("output.render_video=false", "output.image_every=0", "output.points_every=0",
+                 "output.particles=false", "output.meshes=false")
+
+
 def _run(config: str, overrides: list[str], device: torch.device) -> dict:
     from torchfluid.run import reconstruct
 
-    quiet = ["output.render_video=false", "output.image_every=0", "output.points_every=0",
-             "output.particles=false", "output.meshes=false", "output.checkpoint_every=0"]
+    quiet = [*QUIET_OUTPUTS, "output.checkpoint_every=0"]
     cfg = load_config(CONFIGS / f"{config}.yaml", [*quiet, *overrides, f"device={device.type}"])
     with tempfile.TemporaryDirectory() as tmp:
         run_dir = reconstruct(cfg, Path(tmp) / "run", progress=False)
@@ -271,8 +275,7 @@ def _reconstruct_process(overrides: list[str], cache: Path, out: Path) -> dict:
     env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": str(cache), "OMP_NUM_THREADS": "1"}
     command = [sys.executable, "-m", "torchfluid.cli", "reconstruct",
                str(CONFIGS / "gentle_waves.yaml"), "--out", str(out)]
-    for item in ["output.render_video=false", "output.image_every=0", "output.points_every=0",
-                 "output.particles=false", "output.meshes=false", *overrides]:
+    for item in [*QUIET_OUTPUTS, *overrides]:
         command += ["--set", item]
     start = time.perf_counter()
     done = subprocess.run(command, env=env, capture_output=True, text=True)

@@ -14,9 +14,7 @@ import time
 
 import torch
 
-from torchfluid.config import SPHConfig
-from torchfluid.sph import WCSPHSolver
-from torchfluid.sph.bench import SPACING
+from torchfluid.sph.bench import dam_break_solver
 
 SETTINGS = (0.2, "auto")
 ROUNDS, STEPS, WARMUP = 7, 20, 30
@@ -26,13 +24,12 @@ def main() -> None:
     torch.set_num_threads(1)
     sides = [int(a) for a in sys.argv[1:]] or [12, 24]
     for side in sides:
-        a = side * SPACING  # the dam break of `bench sph`: a cube against the x = 0 wall
-        solvers = {
-            skin: WCSPHSolver((0.0, 0.0, 0.0), (3 * a, a, 2 * a), SPACING,
-                              SPHConfig(compile=False, periodic=False, skin=skin), fluid_height=a)
+        built = {
+            skin: dam_break_solver((side, side, side), torch.device("cpu"), False, skin=skin)
             for skin in SETTINGS
         }
-        state, cache = solvers[0.2].initial_state(solvers[0.2].lattice((0, 0, 0), (a, a, a))), None
+        solvers = {skin: solver for skin, (solver, _) in built.items()}
+        state, cache = built[0.2][1], None
         for _ in range(WARMUP):  # the block is collapsing: particles move at 0.1-0.5 m/s
             state, cache, _ = solvers[0.2].step(state, cache)
         times = {k: [] for k in SETTINGS}

@@ -63,44 +63,41 @@ class BruteForceSolver(WCSPHSolver):
         )
 
 
-def block_solver(
-    shape: tuple[int, int, int], device: torch.device, compile: bool, cls: type = WCSPHSolver
+def _block_in_tank(
+    shape: tuple[int, int, int], tank: tuple[float, float, float], device: torch.device,
+    compile: bool, cls: type, settings: dict[str, Any],
 ) -> tuple[WCSPHSolver, Any]:
-    """The benchmark's block: ``shape`` particles (x, y, z) at rest at :data:`SPACING` in a tank
-    of the same footprint with two spacings of headroom; returns the solver (of class ``cls``)
-    and the initial state."""
+    """A block of ``shape`` particles at rest at :data:`SPACING` in the tank's corner at the
+    origin (walled, ``tank`` metres), the solver of class ``cls`` with ``SPHConfig`` fields
+    ``settings``, and its initial state."""
     extent = [n * SPACING for n in shape]
-    cfg = SPHConfig(compile=compile, periodic=False)
-    solver = cls(
-        (0.0, 0.0, 0.0),
-        (extent[0], extent[1], extent[2] + 2 * SPACING),
-        SPACING,
-        cfg,
-        device=device,
-        fluid_height=extent[2],
-    )
+    cfg = SPHConfig(compile=compile, periodic=False, **settings)
+    solver = cls((0.0, 0.0, 0.0), tank, SPACING, cfg, device=device, fluid_height=extent[2])
     state = solver.initial_state(solver.lattice((0.0, 0.0, 0.0), extent))
     return solver, state
+
+
+def block_solver(
+    shape: tuple[int, int, int], device: torch.device, compile: bool, cls: type = WCSPHSolver,
+    **settings: Any,
+) -> tuple[WCSPHSolver, Any]:
+    """The benchmark's block: ``shape`` particles (x, y, z) at rest at :data:`SPACING` in a tank
+    of the same footprint with two spacings of headroom; returns the solver (of class ``cls``,
+    with ``SPHConfig`` fields ``settings``) and the initial state."""
+    x, y, z = (n * SPACING for n in shape)
+    return _block_in_tank(shape, (x, y, z + 2 * SPACING), device, compile, cls, settings)
 
 
 def dam_break_solver(
-    shape: tuple[int, int, int], device: torch.device, compile: bool, cls: type = WCSPHSolver
+    shape: tuple[int, int, int], device: torch.device, compile: bool, cls: type = WCSPHSolver,
+    **settings: Any,
 ) -> tuple[WCSPHSolver, Any]:
     """A moving fluid of ``shape`` particles: a 3D dam break, the block at rest against the
     tank's x = 0 wall in a tank three blocks long (x) and twice as high; the block collapses
-    from the first step (neighbour lists are rebuilt as it flows)."""
-    extent = [n * SPACING for n in shape]
-    cfg = SPHConfig(compile=compile, periodic=False)
-    solver = cls(
-        (0.0, 0.0, 0.0),
-        (3 * extent[0], extent[1], 2 * extent[2]),
-        SPACING,
-        cfg,
-        device=device,
-        fluid_height=extent[2],
-    )
-    state = solver.initial_state(solver.lattice((0.0, 0.0, 0.0), extent))
-    return solver, state
+    from the first step (neighbour lists are rebuilt as it flows). ``settings`` are
+    ``SPHConfig`` fields."""
+    x, y, z = (n * SPACING for n in shape)
+    return _block_in_tank(shape, (3 * x, y, 2 * z), device, compile, cls, settings)
 
 
 #: The scenes of ``bench sph`` and ``bench threads``: a block at rest, and a dam break.
