@@ -179,6 +179,9 @@ class ReconstructionState:
         frame_previous: (1, H, W) the last input frame (to spot a repeated, dropped frame).
         targets_previous: the targets of the last frame done (held on a bad frame, interpolated
             from), or None.
+        fluid_surface: (M,) the surface of ``fluid`` over the target columns as the last frame
+            measured it, or None (then measured again). A function of ``fluid``, so a checkpoint
+            does not save it: it saves the next frame one surface measurement.
     """
 
     fluid: FluidState
@@ -188,6 +191,7 @@ class ReconstructionState:
     low_previous: Tensor | None = None
     frame_previous: Tensor | None = None
     targets_previous: TargetParticles | None = None
+    fluid_surface: Tensor | None = None
 
     def to_payload(self) -> dict[str, Any]:
         """The state as tensors on the CPU and plain types (``torch.save``, weights-only load)."""
@@ -569,7 +573,7 @@ class Reconstructor:
         trusted = quality.trusted(k)
         result = self.advance_frame(
             fluid, index, targets, state.target_offset, state.targets_previous,
-            trust_heights=trusted,
+            trust_heights=trusted, surface=state.fluid_surface if fluid is state.fluid else None,
         )
         overbright, snr = quality.overbright_fraction(k), quality.snr(k)
         notes = []
@@ -582,7 +586,8 @@ class Reconstructor:
             signal_to_noise=snr, notes=tuple(notes), photometric=fit,
         )
         after = replace(
-            state, fluid=result.state, frames_done=index + 1, targets_previous=targets,
+            state, fluid=result.state, fluid_surface=result.surface, frames_done=index + 1,
+            targets_previous=targets,
             # after a held frame the next one gets V_g = 0 rather than a rate across the gap
             low_previous=fields.low[k] if problem is None else None, frame_previous=frame,
         )
@@ -639,9 +644,11 @@ class Reconstructor:
         return rolled.replace(time=fluid.time, step=fluid.step)
 
     def interior_flow(
-        self, fluid: FluidState, targets: TargetParticles, target_offset: float
+        self, fluid: FluidState, targets: TargetParticles, target_offset: float,
+        surface: Tensor | None = None,
     ) -> FlowField | None:
-        """The flow that brings the fluid's surface onto ``targets`` in one frame interval
+        """The flow that brings the fluid's surface (``surface``, :meth:`surface` of ``fluid``
+        when None) onto ``targets`` in one frame interval
         (:func:`~torchfluid.guidance.flow.deadbeat_flow`), or None when ``guidance.w_flow`` is 0.
         """
         if self.weights.w_flow <= 0:
@@ -649,7 +656,8 @@ class Reconstructor:
         b = self.block
         ny, nx = self.column_shape
         return deadbeat_flow(
-            self.target_surface(targets, target_offset), self.surface(fluid), self.column_shape,
+            self.target_surface(targets, target_offset),
+            self.surface(fluid) if surface is None else surface, self.column_shape,
             (self.extent_x / nx, self.extent_y / ny), b.floor, b.depth,
             self.schedule.frame_interval, walls=not self.cfg.sph.periodic,
         )
@@ -658,6 +666,7 @@ class Reconstructor:
     def advance_frame(
         self, fluid: FluidState, frame: int, targets: TargetParticles, target_offset: float,
         previous: TargetParticles | None = None, trust_heights: bool = True,
+        surface: Tensor | None = None,
     ) -> FrameResult:
         """Guided steps of ``guidance.dt`` towards ``targets`` until one frame interval has passed:
         Psi steps, or more when the divergence guard had to halve some (the fluid's clock never
@@ -671,7 +680,8 @@ class Reconstructor:
         over the interval; otherwise they jump once, at the frame's start (as in the paper).
         ``trust_heights=False`` (targets held for a bad frame, or heights flagged unreliable, as
         over-bright) leaves out the interior flow, which would carry the whole fluid onto them
-        within the frame; Eq. 2-4 still act.
+        within the frame; Eq. 2-4 still act. ``surface`` is :meth:`surface` of ``fluid`` when
+        the caller has it (the previous frame's result), else it is measured here.
 
         The frame's first step starts from ``state`` alone (``cache=None``: a new neighbor list)
         and each later one from the cache its predecessor handed on, so a frame depends on its
@@ -682,7 +692,7 @@ class Reconstructor:
         record: list[GuidanceForces] = []
         steps: list[StepStats] = []
         pairs = TargetPairs(self.weights.h, PAIR_SKIN * self.weights.h, self.solver.box)
-        flow = self.interior_flow(fluid, targets, target_offset) if trust_heights else None
+        flow = self.interior_flow(fluid, targets, target_offset, surface) if trust_heights else None
         hook = guidance_hook(targets, self.weights, self.solver, pairs, record, flow)
         interval = self.schedule.frame_interval
         state, start = fluid, fluid.time

@@ -9,6 +9,7 @@ import torch
 
 from torchfluid.sph.kernels import (
     cubic_spline,
+    cubic_spline_and_grad_factor,
     cubic_spline_grad,
     cubic_spline_grad_factor,
     cubic_spline_grad_vector,
@@ -102,3 +103,23 @@ def test_dtype_and_device_kept():
     r = torch.rand(4, dtype=torch.float32)
     assert cubic_spline(r, 1.0, 3).dtype == torch.float32
     assert cubic_spline_grad_factor(r.double(), 1.0, 2).dtype == torch.float64
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_branch_free_forms_equal_the_piecewise_spline(dim):
+    """W, dW/dr and F against the textbook pieces either side of q = 1/2, in float64."""
+    h = 0.04
+    r = torch.linspace(0.0, 1.2 * h, 2001, dtype=torch.float64)
+    q = r / h
+    k = kernel_constant(h, dim)
+    inner = q <= 0.5
+    w_ref = k * torch.where(inner, 6 * q**3 - 6 * q**2 + 1, 2 * (1 - q).clamp(min=0) ** 3)
+    dw_ref = (k / h) * torch.where(inner, 18 * q**2 - 12 * q, -6 * (1 - q).clamp(min=0) ** 2)
+    f_ref = (k / h**2) * torch.where(inner, 18 * q - 12, -6 * (1 - q).clamp(min=0) ** 2 / q)
+    w, f = cubic_spline_and_grad_factor(r, h, dim)
+    scale = k / h**2
+    torch.testing.assert_close(w, w_ref, rtol=0, atol=1e-12 * k)
+    torch.testing.assert_close(cubic_spline(r, h, dim), w_ref, rtol=0, atol=1e-12 * k)
+    torch.testing.assert_close(cubic_spline_grad(r, h, dim), dw_ref, rtol=0, atol=1e-12 * k / h)
+    torch.testing.assert_close(f, f_ref, rtol=0, atol=1e-12 * scale)
+    torch.testing.assert_close(cubic_spline_grad_factor(r, h, dim), f, rtol=0, atol=0)

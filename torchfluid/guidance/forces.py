@@ -114,28 +114,36 @@ def guidance_acceleration(
             f"got {tuple(fluid_densities.shape)}"
         )
     i, g = pairs
-    delta = minimum_image(targets.positions[g] - fluid_positions[i], box)
-    dist = delta.norm(dim=1)
+    n = fluid_positions.shape[0]
+    delta = minimum_image(
+        targets.positions.index_select(0, g) - fluid_positions.index_select(0, i), box
+    )
+    dist = torch.linalg.vector_norm(delta, dim=1)
     kernel = cubic_spline(dist, weights.h, 3)
     inv_rho = 1.0 / fluid_densities
 
     # Eq. 3: coverage of each target by the fluid, sum_i m_i / rho_i W(d_gi, h).
     coverage = torch.zeros(targets.positions.shape[0], dtype=kernel.dtype, device=kernel.device)
-    coverage.index_add_(0, g, fluid_mass * inv_rho[i] * kernel)
+    coverage = coverage.scatter_add(0, g, fluid_mass * inv_rho.index_select(0, i) * kernel)
     alpha = 1.0 - coverage.clamp(max=1.0)
 
-    # Eq. 2; the unit direction is undefined where a particle sits exactly on its target.
-    direction = delta / dist.clamp_min(1e-12)[:, None]
-    traction = torch.zeros_like(fluid_positions)
-    traction.index_add_(0, i, (weights.w_a * alpha[g] * kernel)[:, None] * direction)
+    # Per pair, what each particle sums: Eq. 2's traction along the unit direction (undefined
+    # where a particle sits exactly on its target), and Eq. 4's rate sum_g w_m W and pull
+    # sum_g w_m W V_g, in one flat scatter-add of seven columns.
+    traction = (weights.w_a * alpha.index_select(0, g) * kernel / dist.clamp_min(1e-12))
+    rate_pair = weights.w_m * kernel
+    columns = torch.cat([
+        traction[:, None] * delta, rate_pair[:, None],
+        rate_pair[:, None] * targets.velocities.index_select(0, g),
+    ], dim=1)
+    flat = (7 * i).unsqueeze(1) + torch.arange(7, device=i.device)
+    sums = torch.zeros(7 * n, dtype=kernel.dtype, device=kernel.device)
+    sums = sums.scatter_add(0, flat.reshape(-1), columns.reshape(-1)).view(n, 7)
+    traction, rate, pull = sums[:, :3], sums[:, 3], sums[:, 4:]
 
     # Eq. 4 is a linear relaxation v -> V_bar at the rate c_i = w_m sum_g W / rho_i, with V_bar
     # the kernel-weighted mean target velocity. Taken implicitly over the step (backward Euler:
     # c (V_bar - v) / (1 + c dt)) it is stable at any rate; implicit_dt = 0 gives Eq. 4 as is.
-    rate = torch.zeros_like(inv_rho)
-    rate.index_add_(0, i, weights.w_m * kernel)
-    pull = torch.zeros_like(fluid_positions)
-    pull.index_add_(0, i, (weights.w_m * kernel)[:, None] * targets.velocities[g])
     guidance = pull - rate[:, None] * fluid_velocities
     rate = rate * inv_rho
     if weights.implicit_dt > 0:

@@ -10,6 +10,7 @@ from torchfluid.sph.boundary import boundary_volumes, box_boundary_particles
 from torchfluid.sph.dfsph import DFSPHSolver
 from torchfluid.sph.kernels import (
     cubic_spline,
+    cubic_spline_and_grad_factor,
     cubic_spline_grad,
     cubic_spline_grad_factor,
     cubic_spline_grad_vector,
@@ -55,6 +56,7 @@ __all__ = [
     "compile_cache_dir",
     "compile_cache_warm",
     "cubic_spline",
+    "cubic_spline_and_grad_factor",
     "cubic_spline_grad",
     "cubic_spline_grad_factor",
     "cubic_spline_grad_vector",

@@ -476,6 +476,7 @@ class DFSPHSolver(WCSPHSolver):
             torch.cat([fluid, boundary]),
             cache.matrix,
             cache.masses,
+            cache.alphas,
             list(cache.geometry),
             state.n,
             self.h,

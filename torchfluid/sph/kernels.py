@@ -58,10 +58,8 @@ def cubic_spline(r: Tensor, h: float, dim: int) -> Tensor:
         0.0
     """
     k = kernel_constant(h, dim)
-    q = r * (1.0 / h)
-    inner = (6.0 * q - 6.0) * q * q + 1.0
-    outer = 2.0 * torch.clamp(1.0 - q, min=0.0) ** 3
-    return k * torch.where(q <= 0.5, inner, outer)
+    _, a, b = _spline_parts(r, h)
+    return (2.0 * k) * torch.sub(a**3, b**3, alpha=4.0)
 
 
 def cubic_spline_grad(r: Tensor, h: float, dim: int) -> Tensor:
@@ -72,10 +70,8 @@ def cubic_spline_grad(r: Tensor, h: float, dim: int) -> Tensor:
         0.0
     """
     k = kernel_constant(h, dim)
-    q = r * (1.0 / h)
-    inner = (18.0 * q - 12.0) * q
-    outer = -6.0 * torch.clamp(1.0 - q, min=0.0) ** 2
-    return (k / h) * torch.where(q <= 0.5, inner, outer)
+    _, a, b = _spline_parts(r, h)
+    return (-6.0 * k / h) * torch.sub(a * a, b * b, alpha=4.0)
 
 
 def cubic_spline_grad_factor(r: Tensor, h: float, dim: int) -> Tensor:
@@ -88,13 +84,37 @@ def cubic_spline_grad_factor(r: Tensor, h: float, dim: int) -> Tensor:
         >>> torch.allclose(cubic_spline_grad_factor(r, 1.0, 3) * r, cubic_spline_grad(r, 1.0, 3))
         True
     """
+    return cubic_spline_and_grad_factor(r, h, dim)[1]
+
+
+def cubic_spline_and_grad_factor(r: Tensor, h: float, dim: int) -> tuple[Tensor, Tensor]:
+    """``W(r)`` and ``F(r) = (dW/dr) / r`` together, from one set of shared terms (the SPH
+    density pass needs both).
+
+    Both are written without branches in ``a = max(1 - q, 0)`` and ``b = max(1/2 - q, 0)``:
+    ``W = 2 k (a^3 - 4 b^3)`` and ``F = -(6 k / h^2) (a^2 / max(q, 1/2) + 2 q b)``, which equal
+    the two pieces on either side of ``q = 1/2`` (``b = 0`` beyond it) and are finite at
+    ``r = 0``. A select costs several times an arithmetic pass on CPU.
+
+    Example:
+        >>> r = torch.tensor([0.0, 0.25, 0.75])
+        >>> w, f = cubic_spline_and_grad_factor(r, 1.0, 3)
+        >>> k = kernel_constant(1.0, 3)
+        >>> [round(v, 4) for v in (w / k).tolist()], [round(v, 4) for v in (f / k).tolist()]
+        ([1.0, 0.7188, 0.0312], [-12.0, -7.5, -0.5])
+    """
     k = kernel_constant(h, dim)
+    q, a, b = _spline_parts(r, h)
+    a2 = a * a
+    w = (2.0 * k) * torch.sub(a2 * a, b**3, alpha=4.0)
+    f = (-6.0 * k / (h * h)) * torch.addcmul(a2 / torch.clamp(q, min=0.5), q, b, value=2.0)
+    return w, f
+
+
+def _spline_parts(r: Tensor, h: float) -> tuple[Tensor, Tensor, Tensor]:
+    """``q = r / h``, ``a = max(1 - q, 0)`` and ``b = max(1/2 - q, 0)``."""
     q = r * (1.0 / h)
-    inner = 18.0 * q - 12.0
-    # (1 - q)^2 / q, written so that q -> 0 never divides (that branch is masked by the where).
-    one_minus = torch.clamp(1.0 - q, min=0.0)
-    outer = -6.0 * one_minus * one_minus / torch.clamp(q, min=0.5)
-    return (k / (h * h)) * torch.where(q <= 0.5, inner, outer)
+    return q, torch.clamp(1.0 - q, min=0.0), torch.clamp(0.5 - q, min=0.0)
 
 
 def cubic_spline_grad_vector(dx: Tensor, h: float, dim: int) -> Tensor:

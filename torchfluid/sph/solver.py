@@ -54,7 +54,7 @@ from torchfluid.config import SPHConfig
 from torchfluid.errors import SimulationDiverged
 from torchfluid.sph._compile import maybe_compile
 from torchfluid.sph.boundary import boundary_volumes, box_boundary_particles
-from torchfluid.sph.kernels import cubic_spline, cubic_spline_grad_factor
+from torchfluid.sph.kernels import cubic_spline, cubic_spline_and_grad_factor
 from torchfluid.sph.neighbors import (
     Box,
     NeighborList,
@@ -155,13 +155,17 @@ class StepCache:
         matrix: (N, M) ``neighbors.neighbors`` cut to its widest row, contiguous: the layout the
             pair passes read.
         masses: (N, M) the source mass of every entry of ``matrix`` (0 for padding).
+        alphas: (N, M) the artificial-viscosity alpha of every entry of ``matrix``:
+            ``sph.viscosity`` for fluid sources, ``sph.boundary_viscosity`` for the others; None
+            for compiled passes (they take it from the index).
         position_columns: (d, N) ``positions`` by axis (:func:`columns`).
         source_positions: (N + Nb + 1, d) the sources of the pair passes: fluid, boundary, then
             the ghost row that padding entries point to.
         densities: (N,) summation densities at ``positions``, kg/m^3.
         counts: (N,) number of sources (fluid and boundary, itself included) within h.
-        geometry: the pair geometry ``(dx_0, .., dx_{d-1}, F)`` of every entry of ``matrix``
-            (:func:`density_pass`), or ``()`` for lists too large to keep it.
+        geometry: the pair geometry ``(dx_0, .., dx_{d-1}, F[, r^2])`` of every entry of
+            ``matrix`` (:func:`density_pass`; ``r^2`` for eager passes only), or ``()`` for
+            lists too large to keep it.
         boundary_pairs: (fluid row, boundary index) of every fluid-boundary entry of
             ``neighbors``, or None until a force pass needs them.
         velocities: (N, d) the velocities that the next two fields belong to, or None.
@@ -178,6 +182,7 @@ class StepCache:
     neighbors: NeighborList
     matrix: Tensor
     masses: Tensor
+    alphas: Tensor | None
     position_columns: Tensor
     source_positions: Tensor
     densities: Tensor
@@ -261,15 +266,20 @@ def _displacements(
 ) -> tuple[list[Tensor], Tensor]:
     """Per-axis displacements ``x_i - x_j`` (each (N, M)) and their squared norm."""
     parts = []
-    r2 = None
     for k in range(dim):
         dk = x_t[k].unsqueeze(1) - g[k]
         if use_period:
             dk = dk - period[k] * torch.round(dk * inv_period[k])
         parts.append(dk)
-        r2 = dk * dk if r2 is None else r2 + dk * dk
-    assert r2 is not None
-    return parts, r2
+    return parts, _dot(parts, parts)
+
+
+def _dot(a: list[Tensor], b: list[Tensor]) -> Tensor:
+    """``sum_k a_k b_k`` of per-axis tensors, one fused multiply-add per axis after the first."""
+    out = a[0] * b[0]
+    for ak, bk in zip(a[1:], b[1:], strict=True):
+        out = torch.addcmul(out, ak, bk)
+    return out
 
 
 def density_pass(
@@ -283,6 +293,7 @@ def density_pass(
     h: float,
     dim: int,
     keep_geometry: bool = True,
+    keep_distance: bool = True,
 ) -> tuple[Tensor, Tensor, list[Tensor]]:
     """Summation density (N,), the number of sources within ``h`` (N,) and the pair geometry.
 
@@ -295,18 +306,21 @@ def density_pass(
             so the solver gathers them once per neighbor list (:meth:`WCSPHSolver._entries`).
 
     Returns:
-        ``(rho, count, geometry)``; ``geometry`` is ``[dx_0, .., dx_{d-1}, F]``, each (N, M): the
-        displacements ``x_i - x_j`` and the gradient factor ``F = (dW/dr) / r`` of every entry.
-        :func:`acceleration_pass` reuses it at the same positions instead of gathering the source
-        positions again. With ``keep_geometry=False`` it is ``[]`` (large lists: there, storing
-        and reloading it costs more than the gather it saves).
+        ``(rho, count, geometry)``; ``geometry`` is ``[dx_0, .., dx_{d-1}, F, r^2]``, each
+        (N, M): the displacements ``x_i - x_j``, the gradient factor ``F = (dW/dr) / r`` and the
+        squared distance of every entry. :func:`acceleration_pass` reuses it at the same
+        positions instead of gathering the source positions again. With
+        ``keep_geometry=False`` it is ``[]`` (large lists: there, storing and reloading it costs
+        more than the gather it saves); with ``keep_distance=False`` it ends at ``F`` (compiled
+        passes recompute ``r^2`` from the displacements they load anyway for less than storing
+        it costs).
     """
     g = _gather(src_x, nbrs)
     dx, r2 = _displacements(x_t, g, period, inv_period, use_period, dim)
-    r = torch.sqrt(r2)
-    mw = masses * cubic_spline(r, h, dim)
-    geometry = [*dx, cubic_spline_grad_factor(r, h, dim)] if keep_geometry else []
-    return mw.sum(1), (mw > 0).sum(1), geometry
+    w, grad_factor = cubic_spline_and_grad_factor(torch.sqrt(r2), h, dim)
+    mw = masses * w
+    geometry = [*dx, grad_factor, *([r2] if keep_distance else [])] if keep_geometry else []
+    return mw.sum(1), torch.count_nonzero(mw, dim=1), geometry
 
 
 def acceleration_pass(
@@ -316,6 +330,7 @@ def acceleration_pass(
     src_table: Tensor,
     nbrs: Tensor,
     masses: Tensor,
+    alphas: Tensor | None,
     geometry: list[Tensor],
     n_fluid: int,
     h: float,
@@ -332,41 +347,44 @@ def acceleration_pass(
 ) -> Tensor:
     """Pressure + artificial-viscosity acceleration (N, d) from a dense list.
 
-    ``src_table`` (S, d + 2) columns: velocities (d), density, ``p / rho^2``; ``masses``
-    (N, M) the source mass of every entry (0 for the ghost source of padding entries).
+    ``src_table`` (S, d + 2) columns: velocities (d), density, ``p / rho^2``; ``masses`` and
+    ``alphas`` (N, M) the source mass (0 for the ghost source of padding entries) and the
+    viscosity alpha of every entry (per list: :class:`StepCache`). ``alphas=None`` takes
+    ``alpha_boundary`` for sources ``j >= n_fluid`` and ``alpha_fluid`` for the others from the
+    index (compiled passes: cheaper than loading a matrix).
     ``geometry`` is the pair geometry of :func:`density_pass` at the same positions, or ``[]``:
     then it is computed here from ``x_t`` (d, N) and the source positions ``src_x`` (S, d).
-    Sources ``j >= n_fluid`` are boundary particles (and the ghost): their viscosity
-    alpha is ``alpha_boundary`` and their mirror flag ``mirror_boundary``. The pressure term of a
-    pair is ``p_i / rho_i^2 * (1 + mirror_j) + p_j / rho_j^2`` (mirror = 1 only for boundary
-    sources under pressure mirroring).
+    Sources ``j >= n_fluid`` are boundary particles (and the ghost); with pressure mirroring
+    (``mirror_boundary = 1``) the pressure term of a pair with one is
+    ``2 p_i / rho_i^2 + p_j / rho_j^2``, else every pair's is ``p_i / rho_i^2 + p_j / rho_j^2``.
+
+    The viscosity ``-alpha c h' mu / rho_bar`` of an approaching pair is written as
+    ``-2 alpha c h' min(v_ij . x_ij, 0) / ((r^2 + 0.01 h'^2) (rho_i + rho_j))``, without a
+    select, and enters the pressure term in one fused multiply-divide.
     """
     g = _gather(src_table, nbrs)
     if not geometry:
         gx = _gather(src_x, nbrs)
         dx, r2 = _displacements(x_t, gx, period, inv_period, use_period, dim)
-        geometry = [*dx, cubic_spline_grad_factor(torch.sqrt(r2), h, dim)]
+        geometry = [*dx, cubic_spline_and_grad_factor(torch.sqrt(r2), h, dim)[1], r2]
     dx, grad_factor = geometry[:dim], geometry[dim]
-    vx = None
-    for k in range(dim):
-        term = (v_t[k].unsqueeze(1) - g[k]) * dx[k]
-        vx = term if vx is None else vx + term
-    assert vx is not None
-    r2 = None
-    for k in range(dim):
-        r2 = dx[k] * dx[k] if r2 is None else r2 + dx[k] * dx[k]
+    r2 = geometry[dim + 1] if len(geometry) > dim + 1 else _dot(dx, dx)
+    if alphas is None:
+        alphas = torch.where(nbrs >= n_fluid, alpha_boundary, alpha_fluid)
+    dv = [v_t[k].unsqueeze(1) - g[k] for k in range(dim)]
+    approach = torch.clamp(_dot(dv, dx), max=0.0)
     rho_j, p_j = g[dim], g[dim + 1]
-    boundary = nbrs >= n_fluid
-    mirror = torch.where(boundary, mirror_boundary, 0.0)
-    alpha = torch.where(boundary, alpha_boundary, alpha_fluid)
     p_i = p_over_rho2.unsqueeze(1)
-    pressure = p_i * (1.0 + mirror) + p_j
+    if mirror_boundary:
+        p_i = p_i * (1.0 + torch.where(nbrs >= n_fluid, mirror_boundary, 0.0))
     h_s = 0.5 * h
-    mu = h_s * vx / (r2 + 0.01 * h_s * h_s)
-    rho_bar = 0.5 * (rho.unsqueeze(1) + rho_j)
-    visc = torch.where(vx < 0, (-sound_speed) * alpha * mu / rho_bar, 0.0)
-    coef = -masses * (pressure + visc) * grad_factor
-    return torch.stack([(coef * dx[k]).sum(1) for k in range(dim)], dim=1)
+    rho_sum = rho.unsqueeze(1) + rho_j
+    pressure_visc = torch.addcdiv(
+        p_i + p_j, alphas * approach, (r2 + 0.01 * h_s * h_s) * rho_sum,
+        value=-2.0 * sound_speed * h_s,
+    )
+    coef = (masses * grad_factor) * pressure_visc
+    return -torch.stack([(coef * dx[k]).sum(1) for k in range(dim)], dim=1)
 
 
 def boundary_pressure_pass(
@@ -401,8 +419,10 @@ def boundary_pressure_pass(
         ],
         dim=1,
     )
-    sums = torch.zeros((n_boundary, 3), device=x.device, dtype=x.dtype)
-    sums = sums.index_add(0, boundary_index, vals)
+    # a flat scatter-add: 2.5x faster than index_add of (P, 3) rows on CPU
+    flat = (3 * boundary_index).unsqueeze(1) + torch.arange(3, device=x.device)
+    sums = torch.zeros(3 * n_boundary, device=x.device, dtype=x.dtype)
+    sums = sums.scatter_add(0, flat.reshape(-1), vals.reshape(-1)).view(n_boundary, 3)
     weight = sums[:, 0]
     p_b = (sums[:, 1] + gravity * sums[:, 2]) / torch.clamp(weight, min=1e-30)
     return torch.where(weight > 0, torch.clamp(p_b, min=0.0), torch.zeros_like(p_b))
@@ -863,21 +883,26 @@ class WCSPHSolver:
             "mass": mass,
         }
 
-    def _entries(self, nl: NeighborList) -> tuple[Tensor, Tensor]:
-        """``nl``'s neighbor matrix cut to its widest row, contiguous (N, M), and the source mass
-        of every entry (N, M) (0 for padding).
+    def _entries(self, nl: NeighborList) -> tuple[Tensor, Tensor, Tensor | None]:
+        """``nl``'s neighbor matrix cut to its widest row, contiguous (N, M), the source mass of
+        every entry (N, M) (0 for padding) and, for the eager passes, the viscosity alpha of
+        every entry (N, M) (None when compiled: the fused pass reads it off the index for less
+        than loading a matrix costs).
 
         A contiguous matrix lets the compiled passes run their gathers, pointwise outputs and row
         sums in one loop nest.
         """
-        n = nl.n_query
-        source_mass = torch.cat(
-            [torch.full((n,), self.mass, device=self.device, dtype=self.dtype),
-             self._sources["mass"]]
-        )
+        n, nb = nl.n_query, self.n_boundary + 1
+        full = functools.partial(torch.full, device=self.device, dtype=self.dtype)
+        cfg = self.config
+        columns = [torch.cat([full((n,), self.mass), self._sources["mass"]])]
+        if not self.compile:
+            columns.append(
+                torch.cat([full((n,), cfg.viscosity), full((nb,), cfg.boundary_viscosity)])
+            )
         nbrs = nl.neighbors[:, : max(1, nl.max_count)].contiguous()
-        masses = source_mass.index_select(0, nbrs.reshape(-1)).view(nbrs.shape)
-        return nbrs, masses
+        entries = [e.contiguous() for e in _gather(torch.stack(columns, dim=1), nbrs)]
+        return nbrs, entries[0], entries[1] if len(entries) > 1 else None
 
     def _cache_at(
         self,
@@ -902,9 +927,10 @@ class WCSPHSolver:
             return replace(base, velocities=v, velocity_columns=v_t, max_speed=speed)
         nl = self.neighbor_list(x, base, step_length)
         if base is not None and base.neighbors is nl:
-            nbrs, masses, pairs = base.matrix, base.masses, base.boundary_pairs
+            nbrs, masses, alphas = base.matrix, base.masses, base.alphas
+            pairs = base.boundary_pairs
         else:
-            (nbrs, masses), pairs = self._entries(nl), None
+            (nbrs, masses, alphas), pairs = self._entries(nl), None
         x_t = columns(x) if x_t is None else x_t
         x_all = torch.cat([x, self._sources["x"]])
         keep = nbrs.numel() <= _KEEP_GEOMETRY_ENTRIES
@@ -920,6 +946,7 @@ class WCSPHSolver:
             self.h,
             self.dim,
             keep,
+            not self.compile,
         )
         if velocity is None and base is not None:
             velocity = (base.velocities, base.velocity_columns, base.max_speed)
@@ -929,6 +956,7 @@ class WCSPHSolver:
             neighbors=nl,
             matrix=nbrs,
             masses=masses,
+            alphas=alphas,
             position_columns=x_t,
             source_positions=x_all,
             densities=rho,
@@ -988,6 +1016,7 @@ class WCSPHSolver:
             torch.cat([fluid, boundary]),
             cache.matrix,
             cache.masses,
+            cache.alphas,
             list(cache.geometry),
             n,
             self.h,
