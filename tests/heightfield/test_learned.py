@@ -189,6 +189,48 @@ def test_light_estimate_given_and_estimated():
         no_head(frames)
 
 
+class FlatNet(torch.nn.Module):
+    """A light-taking network that reads frames relative to their mean, as ``sfs_unet``: it sees no
+    plane, and returns flat heights."""
+
+    takes_light = True
+    relative_brightness = True
+
+    def heights(self, frames, light):
+        return torch.zeros_like(frames)
+
+
+def test_the_plane_is_added_where_the_camera_shows_it():
+    """A tilted surface (slope 0.08 along the light) under a known camera: the stage over a
+    mean-relative network recovers the tilt; not under its own light estimate, not without an
+    absolute camera, and not on a frame with over-bright pixels."""
+    light = Light(30.0, 45.0)
+    camera = ImageModel(light, 0.01, albedo=0.8, ambient=0.1, brightness="shading")
+    n = 32
+    ramp = math.cos(light.tilt) * torch.arange(n)[None, :] + math.sin(light.tilt) * torch.arange(
+        n
+    )[:, None]
+    tilted = (0.08 * ramp * camera.pixel_size).expand(2, 1, n, n).clone()
+    frames = render_lambert(tilted, camera)
+    stage = LearnedStage(FlatNet(), camera.pixel_size, light=light, model=camera)
+    assert stage.adds_plane
+    with torch.no_grad():
+        z = stage(frames)
+    truth = tilted - tilted.mean(dim=(2, 3), keepdim=True)
+    assert float((z - truth).abs().max()) < 0.02 * float(truth.abs().max())
+    relative = ImageModel(light, 0.01, brightness="mean")
+    assert not LearnedStage(FlatNet(), 0.01, light=light, model=relative).adds_plane
+    assert not LearnedStage(FlatNet(), 0.01, light=light, light_input="estimate",
+                            model=camera).adds_plane
+    assert not LearnedStage(TinyHeightNet(), 0.01, light=light, model=camera).adds_plane
+    bright = frames.clone()
+    bright[1, :, :8] = 1.0  # a quarter of frame 1 over-bright
+    with torch.no_grad():
+        z = stage(bright)
+    assert float((z[0] - truth[0]).abs().max()) < 0.02 * float(truth.abs().max())
+    assert float(z[1].abs().max()) == 0.0  # no plane on the over-bright frame
+
+
 # --------------------------------------------------------------------------- the shipped network
 
 
@@ -233,3 +275,26 @@ def test_the_light_estimate_and_the_render_fit_from_the_learned_heights():
                      "heightfield.fit_iterations=20"], "gentle_waves")
     learned, _ = _score(["heightfield.stage=learned"], "gentle_waves")
     assert fit < learned
+
+
+def test_a_plane_within_the_darkening_error_is_left_out():
+    """``with_mean_slope`` with a darkening tolerance: a plane smaller than what a 50 % error in the
+    waves' slope energy could read as is not added; a larger one is, unchanged."""
+    from torchfluid.heightfield.pentland import with_mean_slope
+
+    light = Light(0.0, 45.0)
+    camera = ImageModel(light, 0.01, albedo=1.0, brightness="shading")
+    n = 64
+    x = torch.arange(n, dtype=torch.float64)
+    waves = (2.0 * torch.sin(2 * math.pi * 4 * x / n))[None, :].expand(n, n)[None, None]
+    energy = float(((2.0 * 2 * math.pi * 4 / n) ** 2) / 2)  # the waves' mean squared slope
+    bound = 0.5 * energy / (2 * math.tan(light.slant))
+    for slope, kept in ((0.5 * bound, False), (3.0 * bound, True)):
+        surface = waves + slope * x[None, :]
+        frames = render_lambert(surface * camera.pixel_size, camera)
+        z = with_mean_slope(waves, camera.reflectance(frames), light, darkening_tolerance=0.5)
+        added = float((z - waves)[0, 0, 0, 1] - (z - waves)[0, 0, 0, 0])
+        if kept:
+            assert abs(added - slope) < 0.2 * slope
+        else:
+            assert added == 0.0

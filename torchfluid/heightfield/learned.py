@@ -34,9 +34,11 @@ from torch import nn
 
 from torchfluid.config import Config
 from torchfluid.errors import UserError
+from torchfluid.heightfield.pentland import with_mean_slope
+from torchfluid.heightfield.quality import OVERBRIGHT_WARN_FRACTION
 from torchfluid.heightfield.sfs_net import SFSUNet
 from torchfluid.heightfield.stage import HeightFieldStage, register_stage
-from torchfluid.imaging import Light, input_pixel_size
+from torchfluid.imaging import ImageModel, Light, input_pixel_size
 from torchfluid.runtime import write_torch
 
 CHECKPOINT_FORMAT = "torchfluid.learned/1"
@@ -47,6 +49,11 @@ LIGHT_INPUTS = ("given", "estimate")
 #: Frames of a chunk the light is estimated from when it is only reported (``given``); with
 #: ``estimate`` every frame is.
 REPORT_FRAMES = 4
+
+#: The fraction by which the network's slope energy may be off, for the mean-slope plane
+#: (:func:`~torchfluid.heightfield.pentland.with_mean_slope`): ``sfs_unet`` overestimates it by
+#: about 50 % on gentle_waves.
+PLANE_DARKENING_TOLERANCE = 0.5
 
 #: Registered architectures: name -> nn.Module class (built as ``cls(**arch_kwargs)``).
 ARCHITECTURES: dict[str, Callable[..., nn.Module]] = {}
@@ -260,6 +267,17 @@ class LearnedStage(HeightFieldStage):
     last call is kept in :attr:`light_estimate`, (T, 3) unit vectors towards the light (with
     ``given`` it is only reported, and made from :data:`REPORT_FRAMES` frames of the call).
 
+    A network that reads each frame relative to its mean brightness (its class sets
+    ``relative_brightness``, as ``sfs_unet``) cannot see the frame's mean slope (a tilted plane, as
+    in a sloshing tank). Where the camera is known (``model`` with an absolute reflectance), that
+    plane is read from the mean reflectance as ``pentland`` reads it
+    (:func:`~torchfluid.heightfield.pentland.with_mean_slope`) and added to its heights, under the
+    given light only (the plane lies along the light's tilt, and the network's own estimate is
+    too often the mirror light for a plane read along it to help). The network's slope energy is
+    uncertain (:data:`PLANE_DARKENING_TOLERANCE`), so a plane its error could explain is not
+    added; nor one on a frame with over-bright pixels (specular highlights: the clipped
+    reflectance's mean reads as a tilt).
+
     Args:
         network: the module.
         pixel_size: pixel size in metres.
@@ -267,6 +285,8 @@ class LearnedStage(HeightFieldStage):
         light: the light (needed by a light-taking network with ``light_input = given``).
         light_input: ``given`` or ``estimate``.
         trained_on: what the network was trained on (reported, not used).
+        model: the camera, for the mean slope; None, or one whose reflectance is not absolute:
+            no plane is added.
 
     Raises:
         ValueError: an unknown ``light_input``, or ``given`` without a light.
@@ -275,7 +295,7 @@ class LearnedStage(HeightFieldStage):
     def __init__(
         self, network: nn.Module, pixel_size: float, height_scale: float = 1.0,
         light: Light | None = None, light_input: str = "given",
-        trained_on: dict[str, Any] | None = None,
+        trained_on: dict[str, Any] | None = None, model: ImageModel | None = None,
     ) -> None:
         super().__init__(pixel_size, height_scale)
         if light_input not in LIGHT_INPUTS:
@@ -287,16 +307,23 @@ class LearnedStage(HeightFieldStage):
         self.light = light
         self.light_input = light_input
         self.trained_on = dict(trained_on or {})
+        self.model = model
+        #: whether :meth:`estimate` adds the plane of the mean reflectance (see above)
+        self.adds_plane = (
+            bool(getattr(network, "relative_brightness", False)) and light_input == "given"
+            and model is not None and model.absolute
+        )
         #: (T, 3) the network's light estimate for the frames of the last call, or None.
         self.light_estimate: torch.Tensor | None = None
 
     @classmethod
     def from_checkpoint(
         cls, path: str | Path, pixel_size: float, height_scale: float = 1.0,
-        light: Light | None = None, light_input: str = "given",
+        light: Light | None = None, light_input: str = "given", model: ImageModel | None = None,
     ) -> LearnedStage:
         ckpt = read_learned_checkpoint(path)
-        return cls(ckpt.network, pixel_size, height_scale, light, light_input, ckpt.trained_on)
+        return cls(ckpt.network, pixel_size, height_scale, light, light_input, ckpt.trained_on,
+                   model)
 
     def estimate(self, frames: torch.Tensor) -> torch.Tensor:
         if not self.takes_light:
@@ -317,16 +344,22 @@ class LearnedStage(HeightFieldStage):
                 if estimate is None:
                     raise UserError("heightfield.light_input = 'estimate' needs a network with a "
                                     "light head; this checkpoint has none")
-                light = estimate
+                directions = estimate
             else:
-                light = torch.tensor(self.light.direction(), dtype=frames.dtype,
-                                     device=frames.device).expand(frames.shape[0], 3)
-            z = self.network.heights(windows, light)
+                directions = torch.tensor(self.light.direction(), dtype=frames.dtype,
+                                          device=frames.device).expand(frames.shape[0], 3)
+            z = self.network.heights(windows, directions)
         if not isinstance(z, torch.Tensor) or z.shape != frames.shape:
             shape = tuple(z.shape) if isinstance(z, torch.Tensor) else type(z).__name__
             raise UserError(
                 f"the learned network returned {shape} for frames {tuple(frames.shape)}: its "
                 "architecture must map (T, 1, H, W) frames to (T, 1, H, W) heights"
+            )
+        if self.adds_plane and self.model is not None and self.light is not None:
+            shares = self.model.overbright_fraction(frames)
+            z = with_mean_slope(
+                z, self.model.reflectance(frames), self.light, PLANE_DARKENING_TOLERANCE,
+                None if shares is None else shares <= OVERBRIGHT_WARN_FRACTION,
             )
         return z
 
@@ -355,6 +388,6 @@ def _build_learned(cfg: Config) -> LearnedStage:
     h = cfg.heightfield
     return LearnedStage.from_checkpoint(
         checkpoint_path(cfg), input_pixel_size(cfg), h.height_scale,
-        Light.from_config(cfg.light), h.light_input,
+        Light.from_config(cfg.light), h.light_input, ImageModel.from_config(cfg),
     )
 

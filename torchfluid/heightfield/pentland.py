@@ -91,13 +91,46 @@ def pentland_sfs(
     z_hat[..., 0, 0] = 0
     z = torch.fft.irfft2(z_hat, s=(hp, wp))[..., :h, :w]
     z = z.to(reflectance.dtype)
-    if not plane:
-        return z
-    slope = mean_slope_along_light(reflectance, z, light)
-    cols = torch.arange(w, device=e.device, dtype=e.dtype)
-    rows = torch.arange(h, device=e.device, dtype=e.dtype)
+    return with_mean_slope(z, reflectance, light) if plane else z
+
+
+def with_mean_slope(
+    waves: torch.Tensor,
+    reflectance: torch.Tensor,
+    light: Light,
+    darkening_tolerance: float = 0.0,
+    frames_ok: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """``waves`` (T, 1, H, W, pixel units, no mean slope) plus the plane along the light's tilt
+    that the mean of the absolute ``reflectance`` shows (:func:`mean_slope_along_light`).
+
+    The mean brightness also falls with the waves' own slope energy ``<|grad z|^2>`` (by
+    ``cos(sigma) <|grad z|^2> / 2`` to second order), which the solve takes from ``waves``. Where
+    that energy may be off by a fraction ``darkening_tolerance``, a plane slope below
+    ``darkening_tolerance cot(sigma) <|grad z|^2> / 2`` could be that error alone, and no plane
+    is added to that frame; nor to frames where ``frames_ok`` (T,) is False.
+
+    >>> light = Light(0.0, 45.0)
+    >>> s = torch.tensor(0.2)
+    >>> r = (math.cos(light.slant) - math.sin(light.slant) * s) / torch.sqrt(1 + s * s)
+    >>> z = with_mean_slope(torch.zeros(1, 1, 4, 4), r.expand(1, 1, 4, 4), light)
+    >>> along, across = z[0, 0, 0, 1] - z[0, 0, 0, 0], z[0, 0, 1, 0] - z[0, 0, 0, 0]
+    >>> round(float(along), 4), round(float(across), 4)
+    (0.2, 0.0)
+    """
+    h, w = waves.shape[-2:]
+    slope = mean_slope_along_light(reflectance, waves, light)
+    if darkening_tolerance > 0 and math.sin(light.slant) >= MIN_PLANE_SLANT_SIN:
+        zy, zx = torch.gradient(waves, dim=(-2, -1))
+        energy = (zx * zx + zy * zy).mean(dim=(-2, -1), keepdim=True)
+        bound = darkening_tolerance * energy / (2.0 * math.tan(light.slant))
+        slope = torch.where(slope.abs() > bound, slope, torch.zeros_like(slope))
+    if frames_ok is not None:
+        slope = torch.where(frames_ok.view(-1, 1, 1, 1), slope, torch.zeros_like(slope))
+    cols = torch.arange(w, device=waves.device, dtype=waves.dtype)
+    rows = torch.arange(h, device=waves.device, dtype=waves.dtype)
     ramp = math.cos(light.tilt) * cols[None, :] + math.sin(light.tilt) * rows[:, None]
-    return z + slope * (ramp - ramp.mean())
+    return waves + slope * (ramp - ramp.mean())
 
 
 def mean_slope_along_light(
