@@ -108,6 +108,44 @@ def sample_grid(
     return out[:, 0, 0, :]
 
 
+def sample_levels(
+    levels: torch.Tensor,
+    x: torch.Tensor,
+    y: torch.Tensor,
+    level: torch.Tensor,
+    cell: tuple[float, float],
+) -> torch.Tensor:
+    """Trilinear sample of L stacked (C, H, W) fields at points ``(x, y)`` in metres and the
+    fractional level index ``level`` (0 to L - 1): bilinear across, linear between levels.
+
+    Points outside the grid take the value of the nearest border cell, as :func:`sample_grid`.
+
+    Args:
+        levels: (L, C, H, W) values on a grid of cells ``cell = (cell_x, cell_y)`` metres.
+        x, y, level: (N,) the points.
+        cell: the cell size per axis, metres.
+
+    Returns:
+        (N, C) samples.
+
+    >>> levels = torch.stack([torch.zeros(1, 2, 2), torch.ones(1, 2, 2)])  # level 0: 0, 1: 1
+    >>> sample_levels(levels, torch.tensor([0.5]), torch.tensor([0.5]), torch.tensor([0.25]),
+    ...               (0.5, 0.5))
+    tensor([[0.2500]])
+    """
+    if levels.ndim != 4:
+        raise ValueError(f"levels must have shape (L, C, H, W), got {tuple(levels.shape)}")
+    n_levels, _, h, w = levels.shape
+    # align_corners=False: -1 and +1 are the outer edges of the border cells on every axis.
+    u = 2.0 * x / (w * cell[0]) - 1.0
+    v = 2.0 * y / (h * cell[1]) - 1.0
+    grid = torch.stack([u, v, (2.0 * level + 1.0) / n_levels - 1.0], dim=-1).to(levels.dtype)
+    volume = levels.permute(1, 0, 2, 3).unsqueeze(0)  # (1, C, L, H, W)
+    out = F.grid_sample(volume, grid.view(1, 1, 1, -1, 3), mode="bilinear",
+                        padding_mode="border", align_corners=False)
+    return out[0, :, 0, 0, :].t()
+
+
 def backward_differences(
     z: torch.Tensor, pixel_size: float = 1.0
 ) -> tuple[torch.Tensor, torch.Tensor]:

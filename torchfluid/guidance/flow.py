@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from torchfluid.grid import sample_grid
+from torchfluid.grid import sample_levels
 
 #: Depth levels (surface to floor) the flow is computed on; particles interpolate linearly.
 FLOW_LEVELS = 9
@@ -117,24 +117,14 @@ class FlowField:
         columns on the far side of the seam (positions are wrapped into the patch); in a walled
         tank the border columns hold.
         """
-        n_levels, _, h, w = self.levels.shape
-        cx, cy = self.cell
+        n_levels = self.levels.shape[0]
         levels = self.levels.to(positions.dtype)
         x, y = positions[:, 0], positions[:, 1]
         if self.periodic:  # one wrapped column on every side, the patch shifted by one cell
             levels = F.pad(levels, (1, 1, 1, 1), mode="circular")
-            x, y, h, w = x + cx, y + cy, h + 2, w + 2
-        flat = levels.reshape(n_levels * 3, 1, h, w)
-        # sample_grid takes one pixel size: x in units of cy
-        values = sample_grid(flat, x * (cy / cx), y, cy).view(n_levels, 3, -1)
+            x, y = x + self.cell[0], y + self.cell[1]
         depth_below = (self.floor + self.depth - positions[:, 2]).clamp(0.0, self.depth)
-        f = depth_below / self.depth * (n_levels - 1)
-        lower = f.floor().long().clamp(0, n_levels - 2)
-        t = (f - lower)[:, None]
-        column = torch.arange(positions.shape[0], device=positions.device)
-        top = values[lower, :, column]
-        bottom = values[lower + 1, :, column]
-        return torch.lerp(top, bottom, t)
+        return sample_levels(levels, x, y, depth_below * ((n_levels - 1) / self.depth), self.cell)
 
 
 def deadbeat_flow(
