@@ -223,6 +223,10 @@ def test_the_plane_is_added_where_the_camera_shows_it():
     assert not LearnedStage(FlatNet(), 0.01, light=light, light_input="estimate",
                             model=camera).adds_plane
     assert not LearnedStage(TinyHeightNet(), 0.01, light=light, model=camera).adds_plane
+    assert not LearnedStage(FlatNet(), 0.01, light=light, model=camera, mean_slope=False).adds_plane
+    learned = ["heightfield.stage=learned"]
+    assert build_stage(load_config(None, [*learned, "sph.periodic=false"])).adds_plane
+    assert not build_stage(load_config(None, learned)).adds_plane  # periodic: no mean slope
     bright = frames.clone()
     bright[1, :, :8] = 1.0  # a quarter of frame 1 over-bright
     with torch.no_grad():
@@ -277,24 +281,23 @@ def test_the_light_estimate_and_the_render_fit_from_the_learned_heights():
     assert fit < learned
 
 
-def test_a_plane_within_the_darkening_error_is_left_out():
-    """``with_mean_slope`` with a darkening tolerance: a plane smaller than what a 50 % error in the
-    waves' slope energy could read as is not added; a larger one is, unchanged."""
-    from torchfluid.heightfield.pentland import with_mean_slope
+def test_a_plane_is_added_only_where_two_readings_of_it_agree():
+    """``with_agreed_mean_slope``: waves with the right slope energy read the frame's true plane
+    (pentland's linear heights read it too, so it is added); waves with three times the energy
+    misread the darkening as a tilt of the other sign, and no plane is added."""
+    from torchfluid.heightfield.pentland import with_agreed_mean_slope
 
     light = Light(0.0, 45.0)
     camera = ImageModel(light, 0.01, albedo=1.0, brightness="shading")
-    n = 64
+    n, slope = 64, 0.02
     x = torch.arange(n, dtype=torch.float64)
-    waves = (2.0 * torch.sin(2 * math.pi * 4 * x / n))[None, :].expand(n, n)[None, None]
-    energy = float(((2.0 * 2 * math.pi * 4 / n) ** 2) / 2)  # the waves' mean squared slope
-    bound = 0.5 * energy / (2 * math.tan(light.slant))
-    for slope, kept in ((0.5 * bound, False), (3.0 * bound, True)):
-        surface = waves + slope * x[None, :]
-        frames = render_lambert(surface * camera.pixel_size, camera)
-        z = with_mean_slope(waves, camera.reflectance(frames), light, darkening_tolerance=0.5)
-        added = float((z - waves)[0, 0, 0, 1] - (z - waves)[0, 0, 0, 0])
+    waves = (1.0 * torch.sin(2 * math.pi * 4 * x / n))[None, :].expand(n, n)[None, None]
+    frames = render_lambert((waves + slope * x[None, :]) * camera.pixel_size, camera)
+    reflectance = camera.reflectance(frames)
+    for guess, kept in ((waves, True), (3.0 * waves, False)):
+        z = with_agreed_mean_slope(guess, reflectance, light)
+        added = float((z - guess)[0, 0, 0, 1] - (z - guess)[0, 0, 0, 0])
         if kept:
-            assert abs(added - slope) < 0.2 * slope
+            assert abs(added - slope) < 0.1 * slope
         else:
             assert added == 0.0

@@ -34,7 +34,7 @@ from torch import nn
 
 from torchfluid.config import Config
 from torchfluid.errors import UserError
-from torchfluid.heightfield.pentland import with_mean_slope
+from torchfluid.heightfield.pentland import with_agreed_mean_slope
 from torchfluid.heightfield.quality import OVERBRIGHT_WARN_FRACTION
 from torchfluid.heightfield.sfs_net import SFSUNet
 from torchfluid.heightfield.stage import HeightFieldStage, register_stage
@@ -49,11 +49,6 @@ LIGHT_INPUTS = ("given", "estimate")
 #: Frames of a chunk the light is estimated from when it is only reported (``given``); with
 #: ``estimate`` every frame is.
 REPORT_FRAMES = 4
-
-#: The fraction by which the network's slope energy may be off, for the mean-slope plane
-#: (:func:`~torchfluid.heightfield.pentland.with_mean_slope`): ``sfs_unet`` overestimates it by
-#: about 50 % on gentle_waves.
-PLANE_DARKENING_TOLERANCE = 0.5
 
 #: Registered architectures: name -> nn.Module class (built as ``cls(**arch_kwargs)``).
 ARCHITECTURES: dict[str, Callable[..., nn.Module]] = {}
@@ -269,14 +264,16 @@ class LearnedStage(HeightFieldStage):
 
     A network that reads each frame relative to its mean brightness (its class sets
     ``relative_brightness``, as ``sfs_unet``) cannot see the frame's mean slope (a tilted plane, as
-    in a sloshing tank). Where the camera is known (``model`` with an absolute reflectance), that
-    plane is read from the mean reflectance as ``pentland`` reads it
+    in a sloshing tank). In a walled tank (``mean_slope``; a periodic patch of open water has no
+    mean slope) with the camera known (``model`` with an absolute reflectance), that plane is read
+    from the mean reflectance as ``pentland`` reads it
     (:func:`~torchfluid.heightfield.pentland.with_mean_slope`) and added to its heights, under the
     given light only (the plane lies along the light's tilt, and the network's own estimate is
-    too often the mirror light for a plane read along it to help). The network's slope energy is
-    uncertain (:data:`PLANE_DARKENING_TOLERANCE`), so a plane its error could explain is not
-    added; nor one on a frame with over-bright pixels (specular highlights: the clipped
-    reflectance's mean reads as a tilt).
+    too often the mirror light for a plane read along it to help). The waves' own darkening
+    enters that reading, and the network's slope energy is often off, so a frame gets the plane
+    only where ``pentland``'s linear heights read the same plane
+    (:func:`~torchfluid.heightfield.pentland.with_agreed_mean_slope`), and not where it has
+    over-bright pixels (specular highlights: the clipped reflectance's mean reads as a tilt).
 
     Args:
         network: the module.
@@ -287,6 +284,9 @@ class LearnedStage(HeightFieldStage):
         trained_on: what the network was trained on (reported, not used).
         model: the camera, for the mean slope; None, or one whose reflectance is not absolute:
             no plane is added.
+        regularization: ``pentland``'s Tikhonov weight, for the linear heights the plane is
+            checked against.
+        mean_slope: whether the surface can have a mean slope (walls; ``sph.periodic: false``).
 
     Raises:
         ValueError: an unknown ``light_input``, or ``given`` without a light.
@@ -296,6 +296,7 @@ class LearnedStage(HeightFieldStage):
         self, network: nn.Module, pixel_size: float, height_scale: float = 1.0,
         light: Light | None = None, light_input: str = "given",
         trained_on: dict[str, Any] | None = None, model: ImageModel | None = None,
+        regularization: float = 0.002, mean_slope: bool = True,
     ) -> None:
         super().__init__(pixel_size, height_scale)
         if light_input not in LIGHT_INPUTS:
@@ -308,10 +309,11 @@ class LearnedStage(HeightFieldStage):
         self.light_input = light_input
         self.trained_on = dict(trained_on or {})
         self.model = model
+        self.regularization = float(regularization)
         #: whether :meth:`estimate` adds the plane of the mean reflectance (see above)
         self.adds_plane = (
             bool(getattr(network, "relative_brightness", False)) and light_input == "given"
-            and model is not None and model.absolute
+            and model is not None and model.absolute and mean_slope
         )
         #: (T, 3) the network's light estimate for the frames of the last call, or None.
         self.light_estimate: torch.Tensor | None = None
@@ -320,10 +322,11 @@ class LearnedStage(HeightFieldStage):
     def from_checkpoint(
         cls, path: str | Path, pixel_size: float, height_scale: float = 1.0,
         light: Light | None = None, light_input: str = "given", model: ImageModel | None = None,
+        regularization: float = 0.002, mean_slope: bool = True,
     ) -> LearnedStage:
         ckpt = read_learned_checkpoint(path)
         return cls(ckpt.network, pixel_size, height_scale, light, light_input, ckpt.trained_on,
-                   model)
+                   model, regularization, mean_slope)
 
     def estimate(self, frames: torch.Tensor) -> torch.Tensor:
         if not self.takes_light:
@@ -357,8 +360,8 @@ class LearnedStage(HeightFieldStage):
             )
         if self.adds_plane and self.model is not None and self.light is not None:
             shares = self.model.overbright_fraction(frames)
-            z = with_mean_slope(
-                z, self.model.reflectance(frames), self.light, PLANE_DARKENING_TOLERANCE,
+            z = with_agreed_mean_slope(
+                z, self.model.reflectance(frames), self.light, self.regularization,
                 None if shares is None else shares <= OVERBRIGHT_WARN_FRACTION,
             )
         return z
@@ -389,5 +392,6 @@ def _build_learned(cfg: Config) -> LearnedStage:
     return LearnedStage.from_checkpoint(
         checkpoint_path(cfg), input_pixel_size(cfg), h.height_scale,
         Light.from_config(cfg.light), h.light_input, ImageModel.from_config(cfg),
+        h.regularization, mean_slope=not cfg.sph.periodic,
     )
 

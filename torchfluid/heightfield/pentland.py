@@ -43,6 +43,9 @@ from torchfluid.imaging import NEAR_OVERHEAD_SIN, ImageModel, Light, check_frame
 MAX_PLANE_SLOPE = 0.5
 #: Below this sin(slant) (about 3 deg) the plane is not estimated.
 MIN_PLANE_SLANT_SIN = NEAR_OVERHEAD_SIN
+#: :func:`with_agreed_mean_slope`: two readings of a plane agree when they differ by at most this
+#: fraction of the larger.
+PLANE_AGREEMENT = 0.5
 
 
 def pentland_sfs(
@@ -94,21 +97,9 @@ def pentland_sfs(
     return with_mean_slope(z, reflectance, light) if plane else z
 
 
-def with_mean_slope(
-    waves: torch.Tensor,
-    reflectance: torch.Tensor,
-    light: Light,
-    darkening_tolerance: float = 0.0,
-    frames_ok: torch.Tensor | None = None,
-) -> torch.Tensor:
+def with_mean_slope(waves: torch.Tensor, reflectance: torch.Tensor, light: Light) -> torch.Tensor:
     """``waves`` (T, 1, H, W, pixel units, no mean slope) plus the plane along the light's tilt
     that the mean of the absolute ``reflectance`` shows (:func:`mean_slope_along_light`).
-
-    The mean brightness also falls with the waves' own slope energy ``<|grad z|^2>`` (by
-    ``cos(sigma) <|grad z|^2> / 2`` to second order), which the solve takes from ``waves``. Where
-    that energy may be off by a fraction ``darkening_tolerance``, a plane slope below
-    ``darkening_tolerance cot(sigma) <|grad z|^2> / 2`` could be that error alone, and no plane
-    is added to that frame; nor to frames where ``frames_ok`` (T,) is False.
 
     >>> light = Light(0.0, 45.0)
     >>> s = torch.tensor(0.2)
@@ -118,15 +109,46 @@ def with_mean_slope(
     >>> round(float(along), 4), round(float(across), 4)
     (0.2, 0.0)
     """
-    h, w = waves.shape[-2:]
+    return _add_plane(waves, mean_slope_along_light(reflectance, waves, light), light)
+
+
+def with_agreed_mean_slope(
+    waves: torch.Tensor,
+    reflectance: torch.Tensor,
+    light: Light,
+    regularization: float = 0.002,
+    frames_ok: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """:func:`with_mean_slope` for heights from another stage, where two readings of the plane
+    agree.
+
+    The mean brightness falls with the waves' own slope energy as well as with a tilt, so the
+    plane read from it is only as good as the waves' darkening. It is read twice: with
+    ``waves``' darkening and with that of this module's linear heights of the same frames. A
+    frame gets ``waves``' plane only where the two have the same sign and differ by at most
+    :data:`PLANE_AGREEMENT` of the larger; and not where ``frames_ok`` (T,) is False.
+
+    >>> light = Light(0.0, 45.0)
+    >>> s = torch.tensor(0.2)
+    >>> r = (math.cos(light.slant) - math.sin(light.slant) * s) / torch.sqrt(1 + s * s)
+    >>> z = with_agreed_mean_slope(torch.zeros(1, 1, 8, 8), r.expand(1, 1, 8, 8), light)
+    >>> round(float(z[0, 0, 0, 1] - z[0, 0, 0, 0]), 4)  # flat waves: both readings agree
+    0.2
+    """
     slope = mean_slope_along_light(reflectance, waves, light)
-    if darkening_tolerance > 0 and math.sin(light.slant) >= MIN_PLANE_SLANT_SIN:
-        zy, zx = torch.gradient(waves, dim=(-2, -1))
-        energy = (zx * zx + zy * zy).mean(dim=(-2, -1), keepdim=True)
-        bound = darkening_tolerance * energy / (2.0 * math.tan(light.slant))
-        slope = torch.where(slope.abs() > bound, slope, torch.zeros_like(slope))
+    linear = pentland_sfs(reflectance, light, regularization, plane=False)
+    other = mean_slope_along_light(reflectance, linear, light)
+    agree = (slope * other > 0) & (
+        (slope - other).abs() <= PLANE_AGREEMENT * torch.maximum(slope.abs(), other.abs())
+    )
     if frames_ok is not None:
-        slope = torch.where(frames_ok.view(-1, 1, 1, 1), slope, torch.zeros_like(slope))
+        agree = agree & frames_ok.view(-1, 1, 1, 1)
+    return _add_plane(waves, torch.where(agree, slope, torch.zeros_like(slope)), light)
+
+
+def _add_plane(waves: torch.Tensor, slope: torch.Tensor, light: Light) -> torch.Tensor:
+    """``waves`` plus the zero-mean plane of slope ``slope`` (T, 1, 1, 1) along the light's tilt."""
+    h, w = waves.shape[-2:]
     cols = torch.arange(w, device=waves.device, dtype=waves.dtype)
     rows = torch.arange(h, device=waves.device, dtype=waves.dtype)
     ramp = math.cos(light.tilt) * cols[None, :] + math.sin(light.tilt) * rows[:, None]
