@@ -256,8 +256,8 @@ class SFSUNet(nn.Module):
 
     takes_light = True
     #: Each frame is read relative to its mean brightness, so the heights have no mean slope:
-    #: :class:`~torchfluid.heightfield.learned.LearnedStage` adds the plane where the camera is
-    #: known.
+    #: :class:`~torchfluid.heightfield.learned.LearnedStage` adds the plane in a walled tank
+    #: where the camera is known.
     relative_brightness = True
 
     def __init__(
