@@ -11,11 +11,13 @@ import errno
 import fractions
 import json
 import os
+import random
 import shutil
 import signal
 import subprocess
 import sys
 import time
+import wave
 from pathlib import Path
 
 import av
@@ -101,7 +103,11 @@ BAD_INPUTS = {
     "empty video file": (
         lambda d: ["--video", str(_touch(d / "empty.mp4"))], "cannot be opened"),
     "random bytes": (
-        lambda d: ["--video", str(_write(d / "noise.mp4", os.urandom(4096)))], "cannot be opened"),
+        # seeded: some random bytes probe as a stream-less file (the case below)
+        lambda d: ["--video", str(_write(d / "noise.mp4", random.Random(0).randbytes(4096)))],
+        "cannot be opened"),
+    "audio only": (
+        lambda d: ["--video", str(_wav(d / "sound.mp4"))], "no video stream"),
     "text as video": (
         lambda d: ["--video", str(_write(d / "notes.mp4", b"not a video\n" * 50))],
         "cannot be opened"),
@@ -149,6 +155,16 @@ def _touch(path: Path) -> Path:
 
 def _write(path: Path, data: bytes) -> Path:
     path.write_bytes(data)
+    return path
+
+
+def _wav(path: Path) -> Path:
+    """A tenth of a second of silent 8 kHz audio: a file FFmpeg opens, with no video stream."""
+    with wave.open(str(path), "wb") as out:
+        out.setnchannels(1)
+        out.setsampwidth(2)
+        out.setframerate(8000)
+        out.writeframes(b"\0\0" * 800)
     return path
 
 

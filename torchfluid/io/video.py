@@ -247,7 +247,10 @@ class VideoSource:
             ) from None
         if not container.streams.video:
             container.close()
-            raise VideoError(f"{self.path} holds no video stream")
+            raise VideoError(
+                f"video {self.path} cannot be used: FFmpeg reads it as a file with no video stream "
+                "(audio, subtitles or data only); give a video file or a folder of images"
+            )
         return container
 
     def _decode(self, container: av.container.InputContainer) -> Iterator[av.VideoFrame]:
