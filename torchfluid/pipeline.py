@@ -70,8 +70,10 @@ from torchfluid.sph.neighbors import minimum_image, neighbor_pairs
 from torchfluid.sph.solver import StepStats, WCSPHSolver, sound_speed
 from torchfluid.sph.state import FluidState
 
-#: Verlet skin of the fluid-target pair list, in units of h.
-PAIR_SKIN = 0.3
+#: Verlet skin of the fluid-target pair list, in units of h. Every step's guidance forces run over
+#: the list's pairs, (1 + skin)^3 of those within h: at 0.15 a Quickstart frame took 1.13x less
+#: time than at 0.3 and a sph_tank frame 1.08x, with the same surfaces (docs/BENCHMARKS.md).
+PAIR_SKIN = 0.15
 
 
 @dataclass(frozen=True)
