@@ -419,7 +419,7 @@ def boundary_pressure_pass(
         ],
         dim=1,
     )
-    # a flat scatter-add: 2.5x faster than index_add of (P, 3) rows on CPU
+    # one flat scatter-add: a 1.7k-particle CPU step ran 1.06-1.24x faster than with index_add
     flat = (3 * boundary_index).unsqueeze(1) + torch.arange(3, device=x.device)
     sums = torch.zeros(3 * n_boundary, device=x.device, dtype=x.dtype)
     sums = sums.scatter_add(0, flat.reshape(-1), vals.reshape(-1)).view(n_boundary, 3)
