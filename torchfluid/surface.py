@@ -9,6 +9,8 @@ surface at the rest level. Ground truth and reconstruction are measured with the
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -60,16 +62,22 @@ def surface_height(
     z_lo, z_hi = z_range
     if not z_hi > z_lo or dz <= 0:
         raise ValueError(f"need z_hi > z_lo and dz > 0, got z_range={z_range}, dz={dz}")
-    zs = torch.arange(z_lo, z_hi + 0.5 * dz, dz, device=positions.device, dtype=positions.dtype)
+    dtype = positions.dtype
+    zs = torch.arange(z_lo, z_hi + 0.5 * dz, dz, device=positions.device, dtype=dtype)
     m, k = xy.shape[0], zs.shape[0]
-    probes = torch.cat(
-        [xy.to(positions.dtype).repeat_interleave(k, 0), zs.repeat(m)[:, None]], dim=1
-    )
-    i, j = neighbor_pairs(probes, positions, h, box=box)
-    dist = minimum_image(probes[i] - positions[j], box).norm(dim=1)
-    coverage = torch.zeros(m * k, device=positions.device, dtype=positions.dtype)
-    coverage.index_add_(0, i, volumes[j].to(positions.dtype) * cubic_spline(dist, h, 3))
-    coverage = coverage.view(m, k)
+    coverage = torch.zeros(m, k, device=positions.device, dtype=dtype)
+    # Column by column: the particles within h of a column's axis, each evaluated at every
+    # sample up to the highest particle's reach (the coverage is 0 above it). A 2D search
+    # finds the same (sample, particle) pairs as a 3D one over every sample, for far less.
+    reach = (positions[:, 2] > z_lo - h) & (positions[:, 2] < z_hi + h)
+    fluid, volumes = positions[reach], volumes[reach].to(dtype)
+    flat = None if box is None else Box(box.lo[:2], box.hi[:2], box.periodic[:2])
+    i, j = neighbor_pairs(xy.to(dtype), fluid[:, :2].contiguous(), h, box=flat)
+    if i.numel() > 0:
+        stop = min(k, math.ceil((float(fluid[:, 2].max()) + h - z_lo) / dz) + 1)
+        r2 = minimum_image(xy[i].to(dtype) - fluid[j, :2], flat).square().sum(1)
+        dist = (r2[:, None] + (zs[None, :stop] - fluid[j, 2:3]).square()).sqrt()
+        coverage[:, :stop].index_add_(0, i, volumes[j, None] * cubic_spline(dist, h, 3))
 
     above = coverage >= level
     index = torch.arange(k, device=positions.device)

@@ -68,9 +68,8 @@ class WaveTrains:
         )
 
     def __call__(self, x: torch.Tensor, y: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        eta = torch.zeros(
-            torch.broadcast_shapes(x.shape, y.shape, t.shape), dtype=x.dtype, device=x.device
-        )
+        # broadcast_tensors, not broadcast_shapes: the latter imports sympy (about 1 s)
+        eta = torch.zeros_like(torch.broadcast_tensors(x, y, t)[0])
         for kx, ky, a, ph in zip(self.kx, self.ky, self.amplitude, self.phase, strict=True):
             k = math.hypot(kx, ky)
             theta = kx * x + ky * y - deep_water_omega(k) * t + ph
@@ -99,7 +98,7 @@ class RadialRipples:
     def __call__(self, x: torch.Tensor, y: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         r = torch.sqrt((x - self.x0) ** 2 + (y - self.y0) ** 2)
         envelope = torch.sqrt(self.r0 / (r + self.r0)) * (1.0 - torch.exp(-((r / self.r0) ** 2)))
-        eta = torch.zeros(torch.broadcast_shapes(r.shape, t.shape), dtype=x.dtype, device=x.device)
+        eta = torch.zeros_like(torch.broadcast_tensors(r, t)[0])
         for k, a, ph in zip(self.wavenumber, self.amplitude, self.phase, strict=True):
             eta = eta + a * torch.sin(k * r - deep_water_omega(k) * t + ph)
         return eta * envelope

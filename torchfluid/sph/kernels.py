@@ -59,7 +59,8 @@ def cubic_spline(r: Tensor, h: float, dim: int) -> Tensor:
     """
     k = kernel_constant(h, dim)
     _, a, b = _spline_parts(r, h)
-    return (2.0 * k) * torch.sub(a**3, b**3, alpha=4.0)
+    # products, not pow: pow costs several multiplications on CPU
+    return (2.0 * k) * torch.sub(a * a * a, b * b * b, alpha=4.0)
 
 
 def cubic_spline_grad(r: Tensor, h: float, dim: int) -> Tensor:
@@ -106,7 +107,7 @@ def cubic_spline_and_grad_factor(r: Tensor, h: float, dim: int) -> tuple[Tensor,
     k = kernel_constant(h, dim)
     q, a, b = _spline_parts(r, h)
     a2 = a * a
-    w = (2.0 * k) * torch.sub(a2 * a, b**3, alpha=4.0)
+    w = (2.0 * k) * torch.sub(a2 * a, b * b * b, alpha=4.0)
     f = (-6.0 * k / (h * h)) * torch.addcmul(a2 / torch.clamp(q, min=0.5), q, b, value=2.0)
     return w, f
 
