@@ -667,15 +667,20 @@ def _hit_words(
     r2: Tensor,
     use_period: bool,
 ) -> Tensor:
-    """(Q, R, W) float32 hit words: bit b of word w of window r is the exact radius test of the
+    """(Q, R * W) float32 hit words: bit b of word w of window r is the exact radius test of the
     window's candidate ``_WORD * w + b`` (compiled).
 
     ``xs_pad`` (d, Ns + W * _WORD) sorted source positions padded with inf, ``xq_t`` (d, Q)
     sorted query positions, ``start``/``length`` (Q, R) the windows, ``self_pos`` (Q,) the sorted
-    source position that is the query itself (-1: none excluded), ``lanes`` (W, _WORD) the
+    source position that is the query itself (-1: none excluded), ``lanes`` (W * _WORD,) the
     candidate slots, ``r2`` the squared radius in the positions' dtype. The arithmetic is that of
     :func:`_candidate_hits`.
+
+    The word count W stays a symbolic shape, so that a list whose windows grow reuses the kernel:
+    ``lanes`` comes flat, as a size of its own (as (W, _WORD) its W would share the symbol of the
+    dimension d whenever they are equal, and d is specialized by the loop below).
     """
+    lanes = lanes.view(-1, _WORD)
     slot = start[:, :, None, None] + lanes  # sorted source position of each lane
     valid = (lanes < length[:, :, None, None]) & (slot != self_pos[:, None, None, None])
     d2 = None
@@ -687,7 +692,7 @@ def _hit_words(
             dk = dk - period[k] * torch.round(dk * inv_period[k])
         d2 = dk * dk if d2 is None else d2 + dk * dk
     bits = torch.exp2((lanes - lanes[:, :1]).to(torch.float32))
-    return torch.where(valid & (d2 < r2), bits, 0.0).sum(-1)
+    return torch.where(valid & (d2 < r2), bits, 0.0).sum(-1).flatten(1)
 
 
 def _popcount(v: Tensor) -> Tensor:
@@ -831,7 +836,7 @@ def _fused_rows(
     keys = _timed("window keys", maybe_compile(_window_keys, True, eager_fallback=False))
     start, length = _timed("windows", sg.windows)(0, positions.shape[0], keys)
     n_words = max(1, -(-int(length.max()) // _WORD))
-    lanes = torch.arange(n_words * _WORD, device=device).view(n_words, _WORD)
+    lanes = torch.arange(n_words * _WORD, device=device)
     pad = torch.full((sg.xs_t.shape[0], n_words * _WORD), math.inf, device=device, dtype=dtype)
     if include_self:
         self_pos = torch.full_like(sg.q_order, -1)
@@ -840,7 +845,7 @@ def _fused_rows(
     words = _timed("hit words", maybe_compile(_hit_words, True, eager_fallback=False))(
         torch.cat([sg.xs_t, pad], 1), sg.xq_t, start, length, self_pos, lanes, sg.period,
         sg.inv_period, torch.tensor(float(radius) ** 2, device=device, dtype=dtype), sg.use_period,
-    ).reshape(start.shape[0], -1)
+    )
     rank = _inverse_permutation(sg.q_order)
     table = _timed("word table", maybe_compile(_word_table, True, eager_fallback=False))
     w, counts, base = table(words, start, rank)
