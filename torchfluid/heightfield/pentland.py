@@ -212,6 +212,7 @@ class Pentland(ShadingStage):
         model: the light and camera assumed (the scene's); gives the pixel size.
         height_scale: multiplier from pixel units to ``pixel_size`` metres.
         regularization: Tikhonov weight relative to ``sin(slant)^2``.
+        mean_slope: whether the surface can have a mean slope (``ShadingStage``).
 
     >>> stage = Pentland(ImageModel(Light(45.0, 45.0), 0.01), regularization=0.01)
     >>> stage(torch.rand(2, 1, 16, 16)).mean(dim=(1, 2, 3)).abs().max() < 1e-6  # zero-mean
@@ -219,14 +220,15 @@ class Pentland(ShadingStage):
     """
 
     def __init__(
-        self, model: ImageModel, *, height_scale: float = 1.0, regularization: float = 0.002
+        self, model: ImageModel, *, height_scale: float = 1.0, regularization: float = 0.002,
+        mean_slope: bool = True,
     ) -> None:
-        super().__init__(model, height_scale)
+        super().__init__(model, height_scale, mean_slope)
         self.regularization = float(regularization)
 
     def estimate(self, frames: torch.Tensor) -> torch.Tensor:
         e = self.model.reflectance(frames)
-        return pentland_sfs(e, self.model.light, self.regularization, plane=self.model.absolute)
+        return pentland_sfs(e, self.model.light, self.regularization, plane=self.fits_plane)
 
     def extra_repr(self) -> str:
         return f"regularization={self.regularization:g}, " + super().extra_repr()
@@ -236,5 +238,6 @@ class Pentland(ShadingStage):
 def _build_pentland(cfg: Config) -> Pentland:
     h = cfg.heightfield
     return Pentland(
-        ImageModel.from_config(cfg), height_scale=h.height_scale, regularization=h.regularization
+        ImageModel.from_config(cfg), height_scale=h.height_scale, regularization=h.regularization,
+        mean_slope=not cfg.sph.periodic,
     )
