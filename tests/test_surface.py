@@ -39,9 +39,11 @@ def brute_force_surface(positions, volumes, xy, h, z_range, dz, box=None, level=
 
 
 @pytest.mark.parametrize("periodic", [True, False])
-def test_surface_matches_the_brute_force_definition(periodic):
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_surface_matches_the_brute_force_definition(periodic, dtype):
     """A wavy block with a splash particle above it, columns at the periodic seam and one
-    beyond the fluid: the column-wise search gives the definition's heights."""
+    beyond the fluid, a window whose top is not a whole number of steps above its floor: the
+    column-wise search gives the definition's heights."""
     s, h = 0.02, 0.04
     g = torch.Generator().manual_seed(3)
     axis = (torch.arange(10, dtype=torch.float64) + 0.5) * s
@@ -60,10 +62,23 @@ def test_surface_matches_the_brute_force_definition(periodic):
         box = None
         xy = torch.rand(40, 2, generator=g, dtype=torch.float64) * 0.3  # some beyond the block
     xy[-1] = torch.tensor([0.1, 0.1])  # under the splash
-    args = (positions, volumes, xy, h, (-0.15, 0.08), s / 4)
+    args = (positions.to(dtype), volumes.to(dtype), xy.to(dtype), h, (-0.15, 0.0777), s / 4)
     expected = brute_force_surface(*args, box=box)
     measured = surface_height(*args, box=box)
-    assert torch.allclose(measured, expected, rtol=0, atol=1e-12)
+    assert measured.dtype == dtype
+    tolerance = 1e-12 if dtype == torch.float64 else 1e-6
+    assert torch.allclose(measured, expected, rtol=0, atol=tolerance)
     assert measured.std() > 0.002  # the test sees the waves, not a flat block
     if not periodic:
         assert (measured == -0.15).any()  # a column beyond the fluid reads the window's floor
+
+
+def test_surface_rejects_what_it_cannot_measure():
+    positions = torch.tensor([[0.1, 0.1, -0.05]])
+    volumes = torch.full((1,), 1e-5)
+    xy = torch.tensor([[0.1, 0.1]])
+    wraps_z = Box.make((0.0, 0.0, -0.3), (0.2, 0.2, 0.1), True)
+    with pytest.raises(ValueError, match="must not wrap z"):
+        surface_height(positions, volumes, xy, 0.04, (-0.15, 0.08), 0.005, box=wraps_z)
+    with pytest.raises(ValueError, match="NaN or inf"):
+        surface_height(positions * torch.nan, volumes, xy, 0.04, (-0.15, 0.08), 0.005)

@@ -40,11 +40,15 @@ def surface_height(
         h: kernel support radius.
         z_range: (z_lo, z_hi) searched; z_lo must lie inside the fluid, z_hi above it.
         dz: vertical sampling step (the crossing is interpolated linearly between samples).
-        box: periodic axes of the domain, if any.
+        box: the domain, whose x and y axes may wrap (not z: the surface is searched along it).
         level: the coverage that marks the surface (another level gives that iso-surface).
 
     Returns:
         (M,) surface heights; ``z_lo`` where a column holds no fluid above ``z_lo``.
+
+    Raises:
+        ValueError: inputs of the wrong shape, an empty window or step, a box that wraps z, or
+            positions that are not finite.
 
     >>> s = 0.02
     >>> g = (torch.arange(10.0) + 0.5) * s
@@ -62,22 +66,34 @@ def surface_height(
     z_lo, z_hi = z_range
     if not z_hi > z_lo or dz <= 0:
         raise ValueError(f"need z_hi > z_lo and dz > 0, got z_range={z_range}, dz={dz}")
+    if box is not None and box.periodic[2]:
+        raise ValueError("the surface is searched along an open z axis: box must not wrap z")
+    if not bool(torch.isfinite(positions).all()):
+        raise ValueError("positions contain NaN or inf")
     dtype = positions.dtype
     zs = torch.arange(z_lo, z_hi + 0.5 * dz, dz, device=positions.device, dtype=dtype)
     m, k = xy.shape[0], zs.shape[0]
-    coverage = torch.zeros(m, k, device=positions.device, dtype=dtype)
-    # Column by column: the particles within h of a column's axis, each evaluated at every
-    # sample up to the highest particle's reach (the coverage is 0 above it). A 2D search
-    # finds the same (sample, particle) pairs as a 3D one over every sample, for far less.
-    reach = (positions[:, 2] > z_lo - h) & (positions[:, 2] < z_hi + h)
+    # Column by column: the particles within h of a column's axis (a 2D search), each evaluated
+    # on the band of samples within h of its height. That is the coverage a 3D search around
+    # every sample sums, at a cost that does not grow with the depth of the window.
+    band = math.floor(2 * h / dz) + 2
+    coverage = torch.zeros(m, k + band, device=positions.device, dtype=dtype)  # band: overhang
+    reach = (positions[:, 2] > z_lo - h) & (positions[:, 2] < float(zs[-1]) + h)
     fluid, volumes = positions[reach], volumes[reach].to(dtype)
     flat = None if box is None else Box(box.lo[:2], box.hi[:2], box.periodic[:2])
     i, j = neighbor_pairs(xy.to(dtype), fluid[:, :2].contiguous(), h, box=flat)
     if i.numel() > 0:
-        stop = min(k, math.ceil((float(fluid[:, 2].max()) + h - z_lo) / dz) + 1)
+        z = fluid[j, 2]
+        first = torch.ceil((z - h - z_lo) / dz).long().clamp_(min=0)  # <= k - 1 within reach
+        samples = first[:, None] + torch.arange(band, device=z.device)
+        heights = z_lo + samples.to(dtype) * dz
         r2 = minimum_image(xy[i].to(dtype) - fluid[j, :2], flat).square().sum(1)
-        dist = (r2[:, None] + (zs[None, :stop] - fluid[j, 2:3]).square()).sqrt()
-        coverage[:, :stop].index_add_(0, i, volumes[j, None] * cubic_spline(dist, h, 3))
+        dist = (r2[:, None] + (heights - z[:, None]).square()).sqrt()
+        coverage.view(-1).index_add_(
+            0, (i[:, None] * (k + band) + samples).view(-1),
+            (volumes[j, None] * cubic_spline(dist, h, 3)).view(-1),
+        )
+    coverage = coverage[:, :k]
 
     above = coverage >= level
     index = torch.arange(k, device=positions.device)
