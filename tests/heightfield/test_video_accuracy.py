@@ -96,24 +96,6 @@ def test_the_plane_is_read_where_the_reflectance_is_absolute(tilt_slope):
     assert float(plane_slope(heights)[:, 0].mean()) == pytest.approx(tilt_slope, abs=0.003)
 
 
-@pytest.mark.parametrize("stage", ["pentland", "lambert_fit"])
-def test_the_classical_stages_fit_a_plane_only_where_the_surface_can_tilt(stage):
-    """With the camera known, a walled tank (``sph.periodic: false``) gets the frames' real
-    tilt, and a periodic patch of open water, which has no mean slope, gets no plane."""
-    light = Light(0.0, 45.0)
-    x, _ = pixel_grid(64, 64, PIXEL)
-    tilted = periodic_waves() + 0.03 * (x - x.mean())
-    frames = frames_of(tilted, light)
-    camera = ["video.path=clip.mp4", f"video.pixel_size={PIXEL}", "light.tilt_deg=0",
-              "light.slant_deg=45", "video.camera.albedo=0.7", "video.camera.ambient=0.05",
-              f"heightfield.stage={stage}", "heightfield.fit_iterations=20"]
-    walled = build_stage(load_config(None, [*camera, "sph.periodic=false"]))
-    periodic = build_stage(load_config(None, camera))
-    assert walled.fits_plane and not periodic.fits_plane
-    assert float(plane_slope(walled(frames))[:, 0].mean()) == pytest.approx(0.03, abs=0.003)
-    assert float(plane_slope(periodic(frames)).abs().max()) < 0.002
-
-
 def test_the_tilt_is_the_lights_axis_for_waves_of_all_headings():
     light = Light(120.0, 35.0)
     frames = frames_of(broadband_waves(), light)

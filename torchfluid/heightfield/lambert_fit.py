@@ -92,7 +92,6 @@ class LambertFit(ShadingStage):
         regularization: Tikhonov weight of the Pentland start.
         start: a stage whose :meth:`~torchfluid.heightfield.stage.HeightFieldStage.estimate`
             gives the start heights (pixel units), or None for the Pentland start.
-        mean_slope: whether the surface can have a mean slope (``ShadingStage``).
 
     >>> stage = LambertFit(ImageModel(Light(45.0, 45.0), 0.01), iterations=3)
     >>> stage(torch.rand(1, 1, 16, 16)).shape
@@ -108,9 +107,8 @@ class LambertFit(ShadingStage):
         smoothness: float = 1e-3,
         regularization: float = 0.002,
         start: HeightFieldStage | None = None,
-        mean_slope: bool = True,
     ) -> None:
-        super().__init__(model, height_scale, mean_slope)
+        super().__init__(model, height_scale)
         self.iterations = int(iterations)
         self.smoothness = float(smoothness)
         self.regularization = float(regularization)
@@ -124,7 +122,7 @@ class LambertFit(ShadingStage):
                 init = self.start.estimate(frames)
         return lambert_fit_sfs(
             e, self.model.light, self.iterations, self.smoothness, self.regularization, init,
-            plane=self.fits_plane,
+            plane=self.model.absolute,
         )
 
     def extra_repr(self) -> str:
@@ -141,5 +139,4 @@ def _build_lambert_fit(cfg: Config) -> LambertFit:
     return LambertFit(
         ImageModel.from_config(cfg), height_scale=h.height_scale, iterations=h.fit_iterations,
         smoothness=h.fit_smoothness, regularization=h.regularization, start=start,
-        mean_slope=not cfg.sph.periodic,
     )

@@ -212,7 +212,6 @@ class Pentland(ShadingStage):
         model: the light and camera assumed (the scene's); gives the pixel size.
         height_scale: multiplier from pixel units to ``pixel_size`` metres.
         regularization: Tikhonov weight relative to ``sin(slant)^2``.
-        mean_slope: whether the surface can have a mean slope (``ShadingStage``).
 
     >>> stage = Pentland(ImageModel(Light(45.0, 45.0), 0.01), regularization=0.01)
     >>> stage(torch.rand(2, 1, 16, 16)).mean(dim=(1, 2, 3)).abs().max() < 1e-6  # zero-mean
@@ -220,15 +219,14 @@ class Pentland(ShadingStage):
     """
 
     def __init__(
-        self, model: ImageModel, *, height_scale: float = 1.0, regularization: float = 0.002,
-        mean_slope: bool = True,
+        self, model: ImageModel, *, height_scale: float = 1.0, regularization: float = 0.002
     ) -> None:
-        super().__init__(model, height_scale, mean_slope)
+        super().__init__(model, height_scale)
         self.regularization = float(regularization)
 
     def estimate(self, frames: torch.Tensor) -> torch.Tensor:
         e = self.model.reflectance(frames)
-        return pentland_sfs(e, self.model.light, self.regularization, plane=self.fits_plane)
+        return pentland_sfs(e, self.model.light, self.regularization, plane=self.model.absolute)
 
     def extra_repr(self) -> str:
         return f"regularization={self.regularization:g}, " + super().extra_repr()
@@ -238,6 +236,5 @@ class Pentland(ShadingStage):
 def _build_pentland(cfg: Config) -> Pentland:
     h = cfg.heightfield
     return Pentland(
-        ImageModel.from_config(cfg), height_scale=h.height_scale, regularization=h.regularization,
-        mean_slope=not cfg.sph.periodic,
+        ImageModel.from_config(cfg), height_scale=h.height_scale, regularization=h.regularization
     )

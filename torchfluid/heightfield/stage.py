@@ -130,29 +130,16 @@ class ShadingStage(HeightFieldStage):
     Args:
         model: the light and camera assumed (the scene's); gives the pixel size.
         height_scale: multiplier from pixel units to ``pixel_size`` metres.
-        mean_slope: whether the surface can have a mean slope: a walled tank can tilt as a
-            whole, while a periodic patch of open water (``sph.periodic: true``) has none, and
-            its fluid could not follow one.
 
     Raises:
         TypeError: ``model`` is not an :class:`~torchfluid.imaging.ImageModel`.
     """
 
-    def __init__(
-        self, model: ImageModel, height_scale: float = 1.0, mean_slope: bool = True
-    ) -> None:
+    def __init__(self, model: ImageModel, height_scale: float = 1.0) -> None:
         if not isinstance(model, ImageModel):
             raise TypeError(f"model must be an ImageModel, got {type(model).__name__}")
         super().__init__(model.pixel_size, height_scale)
         self.model = model
-        self.mean_slope = bool(mean_slope)
-
-    @property
-    def fits_plane(self) -> bool:
-        """Whether the heights get the plane (the mean slope) that the frames' mean reflectance
-        shows: only where the surface can have one and the reflectance is absolute (the camera
-        is known; with ``mean`` brightness the mean reflectance is fixed and shows none)."""
-        return self.mean_slope and self.model.absolute
 
     def overbright_fraction(self, frames: torch.Tensor) -> torch.Tensor | None:
         """(T,) share of each frame's pixels brighter than the image model allows
