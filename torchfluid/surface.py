@@ -77,7 +77,9 @@ def surface_height(
     # on the band of samples within h of its height. That is the coverage a 3D search around
     # every sample sums, at a cost that does not grow with the depth of the window.
     band = math.floor(2 * h / dz) + 2
-    coverage = torch.zeros(m, k + band, device=positions.device, dtype=dtype)  # band: overhang
+    # the window's samples, then a band's overhang above them (summed into, then cut off)
+    samples_z = torch.cat([zs, zs[-1] + dz * torch.arange(1, band + 1, device=zs.device)])
+    coverage = torch.zeros(m, k + band, device=positions.device, dtype=dtype)
     reach = (positions[:, 2] > z_lo - h) & (positions[:, 2] < float(zs[-1]) + h)
     fluid, volumes = positions[reach], volumes[reach].to(dtype)
     flat = None if box is None else Box(box.lo[:2], box.hi[:2], box.periodic[:2])
@@ -86,9 +88,8 @@ def surface_height(
         z = fluid[j, 2]
         first = torch.ceil((z - h - z_lo) / dz).long().clamp_(min=0)  # <= k - 1 within reach
         samples = first[:, None] + torch.arange(band, device=z.device)
-        heights = z_lo + samples.to(dtype) * dz
         r2 = minimum_image(xy[i].to(dtype) - fluid[j, :2], flat).square().sum(1)
-        dist = (r2[:, None] + (heights - z[:, None]).square()).sqrt()
+        dist = (r2[:, None] + (samples_z[samples] - z[:, None]).square()).sqrt()
         coverage.view(-1).index_add_(
             0, (i[:, None] * (k + band) + samples).view(-1),
             (volumes[j, None] * cubic_spline(dist, h, 3)).view(-1),

@@ -22,7 +22,7 @@ from torch import Tensor
 
 from torchfluid.guidance.targets import TargetParticles
 from torchfluid.sph.kernels import cubic_spline
-from torchfluid.sph.neighbors import Box, minimum_image
+from torchfluid.sph.neighbors import Box, minimum_image, sum_over_pairs
 
 
 @dataclass(frozen=True)
@@ -129,16 +129,14 @@ def guidance_acceleration(
 
     # Per pair, what each particle sums: Eq. 2's traction along the unit direction (undefined
     # where a particle sits exactly on its target), and Eq. 4's rate sum_g w_m W and pull
-    # sum_g w_m W V_g, in one flat scatter-add of seven columns.
+    # sum_g w_m W V_g, summed over the pairs as seven columns at once.
     traction = (weights.w_a * alpha.index_select(0, g) * kernel / dist.clamp_min(1e-12))
     rate_pair = weights.w_m * kernel
     columns = torch.cat([
         traction[:, None] * delta, rate_pair[:, None],
         rate_pair[:, None] * targets.velocities.index_select(0, g),
     ], dim=1)
-    flat = (7 * i).unsqueeze(1) + torch.arange(7, device=i.device)
-    sums = torch.zeros(7 * n, dtype=kernel.dtype, device=kernel.device)
-    sums = sums.scatter_add(0, flat.reshape(-1), columns.reshape(-1)).view(n, 7)
+    sums = sum_over_pairs(columns, i, n)
     traction, rate, pull = sums[:, :3], sums[:, 3], sums[:, 4:]
 
     # Eq. 4 is a linear relaxation v -> V_bar at the rate c_i = w_m sum_g W / rho_i, with V_bar

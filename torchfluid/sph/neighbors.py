@@ -857,6 +857,25 @@ def _fused_rows(
 # --------------------------------------------------------------------------- pair lists
 
 
+def sum_over_pairs(values: Tensor, index: Tensor, n: int) -> Tensor:
+    """(n, C) row sums of per-pair ``values`` (P, C): row ``index[p]`` gets ``values[p]``.
+
+    One scatter-add over the flattened values, which is faster on CPU than ``index_add`` of
+    (P, C) rows: a 1.7k-particle step with its wall pressures and guidance forces summed this
+    way ran 1.06-1.24x faster (docs/BENCHMARKS.md, "Fused pair passes").
+
+    Example:
+        >>> sum_over_pairs(torch.tensor([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]]),
+        ...                torch.tensor([1, 0, 1]), 2)
+        tensor([[3., 4.],
+                [6., 8.]])
+    """
+    c = values.shape[1]
+    flat = (c * index).unsqueeze(1) + torch.arange(c, device=index.device)
+    sums = torch.zeros(c * n, device=values.device, dtype=values.dtype)
+    return sums.scatter_add(0, flat.reshape(-1), values.reshape(-1)).view(n, c)
+
+
 def neighbor_pairs(
     query_positions: Tensor,
     source_positions: Tensor | None = None,

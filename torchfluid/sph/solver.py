@@ -60,6 +60,7 @@ from torchfluid.sph.neighbors import (
     NeighborList,
     _sum_squares,
     build_neighbor_list,
+    sum_over_pairs,
     update_neighbor_list,
     wrap_positions,
 )
@@ -419,10 +420,7 @@ def boundary_pressure_pass(
         ],
         dim=1,
     )
-    # one flat scatter-add: a 1.7k-particle CPU step ran 1.06-1.24x faster than with index_add
-    flat = (3 * boundary_index).unsqueeze(1) + torch.arange(3, device=x.device)
-    sums = torch.zeros(3 * n_boundary, device=x.device, dtype=x.dtype)
-    sums = sums.scatter_add(0, flat.reshape(-1), vals.reshape(-1)).view(n_boundary, 3)
+    sums = sum_over_pairs(vals, boundary_index, n_boundary)
     weight = sums[:, 0]
     p_b = (sums[:, 1] + gravity * sums[:, 2]) / torch.clamp(weight, min=1e-30)
     return torch.where(weight > 0, torch.clamp(p_b, min=0.0), torch.zeros_like(p_b))
