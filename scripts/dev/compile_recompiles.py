@@ -7,7 +7,8 @@ Steps `bench sph`'s dam break (SIDE^3 particles) with `sph.compile` on one threa
 a few steps, the seconds since the first step (which compiles), the list builds, the graphs
 dynamo compiled and the widths the neighbour matrix took. Run with `TORCH_LOGS=recompiles` to
 see why a kernel recompiled. The bench's tank overflows its far wall after about 0.4 s (the
-run-up passes the wall's top), so the run stops at the first failed step.
+run-up passes the wall's top), so the run stops at the first failed step and prints the highest
+particle's height beside the walls'.
 """
 
 import sys
@@ -31,7 +32,9 @@ def main() -> None:
         try:
             state, cache, _ = solver.step(state, cache)
         except SimulationDiverged as error:
-            print(f"step {step}: {str(error).splitlines()[0][:120]}")
+            top = float(state.positions[:, 2].max())
+            print(f"step {step}: {str(error)[:100]}... (highest particle at z = {top:.3f} m, "
+                  f"the walls' top at {solver.box.hi[2]:.3f} m)")
             break
         widths.add(int(cache.matrix.shape[1]))
         if step == 1:
