@@ -13,3 +13,4 @@ guidance:
   w_a: 0.5          # x 1/h
   w_m: 0.015        # x 1/h
   w_flow: 0.0       # no interior flow guidance
+  initial_shape: flat  # a settled, flat fluid at frame 0

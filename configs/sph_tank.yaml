@@ -26,3 +26,8 @@ sph:
   # tank itself differs by 4.3 mm (Eq. 7 mean) at alpha 0.05 and 1.7 mm at 0.2 (`bench tank`,
   # "twin"). The more viscous tank keeps that floor well under the error being measured.
   viscosity: 0.2
+guidance:
+  # The tank is at rest when its video starts: its frame 0 is flat, and moving the fluid onto
+  # frame 0's heights would put their error into the particles Eq. 7 follows (6.90 mm with
+  # `frame` against 6.62 mm, docs/BENCHMARKS.md "The fluid's start").
+  initial_shape: flat

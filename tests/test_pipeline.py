@@ -157,6 +157,32 @@ def test_preroll_starts_the_fluid_in_frame_0s_shape(settled):
 
 
 @pytest.mark.slow
+def test_initial_shape_moves_the_fluid_onto_frame_0_without_compressing_it(settled):
+    """guidance.initial_shape: frame carries the settled fluid along the potential flow onto
+    frame 0's targets: the surface reaches them, no particle is compressed, and the velocities
+    and the clock are left as they were; flat (the paper) leaves the fluid."""
+    rec, start = settled
+    offset = start.target_offset
+    state = start.fluid
+    targets = rec.targets(standing_wave(0.012, 0.1, 0.4), None, offset)  # the crest of the wave
+    goal = rec.target_surface(targets, offset)
+    before = (rec.surface(state) - goal).pow(2).mean().sqrt().item()
+    shaped = rec.shape_start(state, targets, offset)
+    after = (rec.surface(shaped) - goal).pow(2).mean().sqrt().item()
+    assert after < 0.1 * before  # 8.3 mm -> 0.45 mm
+    rho0 = rec.solver.rest_density
+    densities = [rec.solver.initial_state(s.positions).densities / rho0 for s in (state, shaped)]
+    # No particle is pressed beyond the settled fluid's densest (the pressure would kick it):
+    # a wave this steep (k A = 0.38 on four layers) reaches 1.0105 against 1.0052.
+    assert densities[1].max().item() < densities[0].max().item() + 0.01
+    assert torch.equal(shaped.velocities, state.velocities)
+    assert (shaped.time, shaped.step) == (state.time, state.step)
+    flat = Reconstructor(tiny_config("guidance.initial_shape=flat"), (PIXELS, PIXELS),
+                         EXTENT / PIXELS, 25.0, torch.device("cpu"))
+    assert flat.shape_start(state, targets, offset) is state
+
+
+@pytest.mark.slow
 def test_unguided_fluid_does_not_follow(settled):
     """The same run with both weights 0: the surface stays flat (the test above is not free)."""
     _, start = settled

@@ -431,6 +431,13 @@ class GuidanceConfig:
     settle_damping_time: float = param(
         0.05, "Time constant tau of the drag -v/tau applied while settling, s.", gt=0.0
     )
+    initial_shape: Literal["frame", "flat"] = param(
+        "frame",
+        "The fluid's surface when the clock starts: frame (the settled fluid moved onto frame 0's "
+        "targets along the linear potential flow, so a video that opens on moving water does "
+        "not start with a lag; torchfluid.guidance.flow.displace_onto) | flat (the paper: a "
+        "settled, flat fluid, as a tank at rest).",
+    )
     preroll_time: float = param(
         0.0,
         "Seconds of guided steps towards frame 0's targets (held, V_g = 0, settling drag) "

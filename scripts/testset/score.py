@@ -9,8 +9,8 @@ nothing else of the video is known to the run unless ``--camera given`` passes i
   the truth, RMSE over the truth's standard deviation, from heights.npz, and the photometric
   residual where the version reports it;
 * ``torchfluid reconstruct`` for the stages of ``--fluid``: the fluid surface against the truth
-  (``surface_rmse_rel``), with ``fluid.spacing_bounds`` capped (``--spacing-bounds``) so that a
-  run stays within a minute or two on a laptop CPU.
+  (``surface_rmse_rel``), sized as the config sizes it (``--spacing-bounds`` caps
+  ``fluid.spacing_bounds`` for quicker runs: a short chop then gets too few particles).
 
     python scripts/testset/score.py OUT [--stages pentland lambert_fit tsai_shah]
         [--fluid pentland lambert_fit] [--camera given|unknown] [--light given|auto]
@@ -67,8 +67,9 @@ def heights(video: Path, entry: dict, stage: str, args) -> dict:
 
 
 def fluid(video: Path, entry: dict, stage: str, args) -> dict:
-    settings = [*QUIET, *overrides(video, entry, stage, args),
-                f"fluid.spacing_bounds=[{args.spacing_bounds[0]},{args.spacing_bounds[1]}]"]
+    settings = [*QUIET, *overrides(video, entry, stage, args)]
+    if args.spacing_bounds:
+        settings.append(f"fluid.spacing_bounds=[{args.spacing_bounds[0]},{args.spacing_bounds[1]}]")
     with tempfile.TemporaryDirectory() as tmp:
         proc = subprocess.run(command("reconstruct", args.config, video, f"{tmp}/run", settings,
                                       args), capture_output=True, text=True)
@@ -91,7 +92,8 @@ def main() -> None:
     parser.add_argument("--camera", choices=("given", "unknown"), default="unknown")
     parser.add_argument("--light", choices=("given", "auto"), default="given")
     parser.add_argument("--frames", type=int, default=10)
-    parser.add_argument("--spacing-bounds", type=float, nargs=2, default=(0.04, 0.1))
+    parser.add_argument("--spacing-bounds", type=float, nargs=2,
+                        help="fluid.spacing_bounds of the fluid runs (default: the config's)")
     parser.add_argument("--only", nargs="*")
     parser.add_argument("--json", type=Path)
     parser.add_argument("--config", type=Path, default=CONFIG,
