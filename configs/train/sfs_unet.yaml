@@ -1,5 +1,5 @@
 # The training run of the network shipped in the package (torchfluid/heightfield/weights/
-# sfs_unet.pt, the default of `heightfield.stage: learned`): one CPU thread, about half an hour on
+# sfs_unet.pt, the default of `heightfield.stage: learned`): one CPU thread, 48 minutes on
 # the development VM (docs/learned.md, docs/BENCHMARKS.md "The learned height-field stage"):
 #
 #   OMP_NUM_THREADS=1 nice -n 5 python -m torchfluid train configs/train/sfs_unet.yaml
@@ -18,12 +18,12 @@ data:
   views: 2
   sizes: [48, 64, 96]
 optim:
-  steps: 2600
+  steps: 12000
   lr: 0.002
   warmup: 100
   # most steps learn the heights under the true light (what the shipped stage is measured on)
   estimated_light_share: 0.25
 validation:
-  every: 400
+  every: 1000
 output:
-  checkpoint_every: 200
+  checkpoint_every: 500

@@ -31,13 +31,19 @@ import numpy as np
 QUIET = ["output.render_video=false", "output.image_every=0", "output.points_every=0",
          "output.particles=false", "output.checkpoint_every=0"]
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "gentle_waves.yaml"
+#: Stages that are a stage with settings (the rows of ``torchfluid bench sfs``).
+STAGE_SETTINGS = {
+    "lambert_fit@learned": ["heightfield.stage=lambert_fit", "heightfield.fit_start=learned"],
+}
 
 
 def overrides(video: Path, entry: dict, stage: str, args) -> list[str]:
-    out = [*entry["set"], f"heightfield.stage={stage}", f"video.truth={video / 'ground_truth.npz'}",
+    out = [*entry["set"], *STAGE_SETTINGS.get(stage, [f"heightfield.stage={stage}"]),
+           f"video.truth={video / 'ground_truth.npz'}",
            f"video.stop={args.frames}"]
     if args.camera == "given":
         out += entry["camera_set"]
+    out += args.set
     if args.light == "auto":
         out = [o for o in out if not o.startswith("light.")] + ["light=auto"]
     return out
@@ -98,6 +104,8 @@ def main() -> None:
     parser.add_argument("--json", type=Path)
     parser.add_argument("--config", type=Path, default=CONFIG,
                         help="the config every run starts from (default configs/gentle_waves.yaml)")
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="settings added to every run (for instance heightfield.checkpoint=F)")
     parser.add_argument("--loud", action="store_true",
                         help="no --quiet (for a torchfluid without it)")
     args = parser.parse_args()

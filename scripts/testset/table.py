@@ -65,7 +65,8 @@ def main() -> None:
     columns = []  # (setting, stage, figure)
     for name, rows in settings.items():
         stages = sorted({stage for _, stage in rows}, key=["pentland", "lambert_fit",
-                                                           "tsai_shah", "learned"].index)
+                                                           "tsai_shah", "learned",
+                                                           "lambert_fit@learned"].index)
         for stage in stages:
             columns.append((name, stage, "heightfield_rel"))
             if any("surface_rel" in r for (_, s), r in rows.items() if s == stage):
