@@ -183,6 +183,25 @@ def test_initial_shape_moves_the_fluid_onto_frame_0_without_compressing_it(settl
 
 
 @pytest.mark.slow
+def test_initial_shape_keeps_a_walled_fluid_inside_its_tank():
+    """A wave of two spacings, too short for the fluid: the flow's mirror at the walls does not
+    hold for it, and the shaped particles must still stay in the tank and above its floor."""
+    rec = Reconstructor(tiny_config("sph.periodic=false"), (PIXELS, PIXELS), EXTENT / PIXELS,
+                        25.0, torch.device("cpu"))
+    start = rec.start()
+    x = (torch.arange(PIXELS) + 0.5) * (EXTENT / PIXELS)
+    low = (0.006 * torch.cos(2 * math.pi * x / 0.05)).expand(PIXELS, PIXELS)[None].clone()
+    targets = rec.targets(low, None, start.target_offset)
+    shaped = rec.shape_start(start.fluid, targets, start.target_offset)
+    assert not torch.equal(shaped.positions, start.fluid.positions)
+    assert rec.solver.wall_penetration(shaped.positions).item() == 0.0
+    settled = start.fluid.positions
+    assert shaped.positions[:, :2].min().item() >= settled[:, :2].min().item()
+    assert shaped.positions[:, :2].max().item() <= settled[:, :2].max().item()
+    assert shaped.positions[:, 2].min().item() >= settled[:, 2].min().item()
+
+
+@pytest.mark.slow
 def test_unguided_fluid_does_not_follow(settled):
     """The same run with both weights 0: the surface stays flat (the test above is not free)."""
     _, start = settled

@@ -435,13 +435,13 @@ class GuidanceConfig:
         "frame",
         "The fluid's surface when the clock starts: frame (the settled fluid moved onto frame 0's "
         "targets along the linear potential flow, so a video that opens on moving water does "
-        "not start with a lag; torchfluid.guidance.flow.displace_onto) | flat (the paper: a "
+        "not start with a lag; torchfluid.pipeline.Reconstructor.shape_start) | flat (the paper: a "
         "settled, flat fluid, as a tank at rest).",
     )
     preroll_time: float = param(
         0.0,
         "Seconds of guided steps towards frame 0's targets (held, V_g = 0, settling drag) "
-        "before the clock starts, so the fluid starts in frame 0's shape (0: the paper, flat).",
+        "before the clock starts, so the fluid settles into frame 0's shape (0: none).",
         ge=0.0,
     )
     interpolate: bool = param(False, "Interpolate targets linearly between frames.")

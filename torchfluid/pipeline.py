@@ -70,8 +70,9 @@ from torchfluid.sph.neighbors import minimum_image, neighbor_pairs, wrap_positio
 from torchfluid.sph.solver import StepStats, WCSPHSolver, sound_speed
 from torchfluid.sph.state import FluidState
 
-#: Passes of :meth:`Reconstructor.shape_start`. On a test-set sea (windsea_t250, pentland) the
-#: first 10 frames' surface went from 0.48 of the truth's std (flat start) to 0.430 / 0.422 /
+#: Passes of :meth:`Reconstructor.shape_start`. On a test-set sea (windsea_t250, pentland,
+#: ``scripts/testset/score.py --only windsea_t250_s45_linear --spacing-bounds 0.04 0.1``) the
+#: first 10 frames' surface went from 0.477 of the truth's std (flat start) to 0.430 / 0.422 /
 #: 0.420 after 1 / 2 / 3 passes; each pass is one surface measurement.
 SHAPE_PASSES = 3
 
@@ -647,19 +648,27 @@ class Reconstructor:
         over the first frames (on the Quickstart 0.74, 0.52 and 0.42 of the truth's std in frames
         0-2, against 0.38-0.41 after). The particles are instead carried along the linear
         potential flow that closes the gap (:func:`~torchfluid.guidance.flow.deadbeat_flow` over
-        a unit interval: its velocity is the displacement). That flow is divergence-free, so the
-        density is kept to first order in the slopes. Each of :data:`SHAPE_PASSES` passes
-        re-measures the surface and closes what linear theory left. Velocities stay zero: frame
-        0 has no rate of its own.
+        a unit interval: its velocity is the displacement). That flow is divergence-free apart
+        from its mean rise, which stretches every column alike, so the density is kept to first
+        order in the slopes. Each of :data:`SHAPE_PASSES` passes re-measures the surface and
+        closes what linear theory left. The velocities are left as settled: frame 0 has no rate
+        of its own. No particle leaves the settled fluid's footprint across a wall or goes below
+        its lowest layer: the flow's mirror at a wall holds only for waves the fluid resolves.
         """
         if self.cfg.guidance.initial_shape == "flat":
             return fluid
         want = self.target_surface(targets, target_offset)
         positions = fluid.positions
+        lo, hi = positions.amin(dim=0), positions.amax(dim=0)
+        periodic = self.solver.box.periodic
         for _ in range(SHAPE_PASSES):
             displacement = self.gap_flow(want, self.block.surface(positions, self.columns), 1.0)
             positions = wrap_positions(
                 positions + displacement.sample(positions), self.solver.box
+            )
+            positions = torch.stack(
+                [positions[:, k].clamp(lo[k], hi[k]) if not periodic[k] else positions[:, k]
+                 for k in range(2)] + [positions[:, 2].clamp_min(lo[2])], dim=1,
             )
         return fluid.replace(positions=positions)
 

@@ -14,7 +14,8 @@ nothing else of the video is known to the run unless ``--camera given`` passes i
 
     python scripts/testset/score.py OUT [--stages pentland lambert_fit tsai_shah]
         [--fluid pentland lambert_fit] [--camera given|unknown] [--light given|auto]
-        [--frames 10] [--json scores.json] [--config CONFIG] [--loud]
+        [--frames 10] [--only VIDEO ...] [--spacing-bounds MIN MAX] [--set KEY=VALUE ...]
+        [--json scores.json] [--config CONFIG] [--loud]
 """
 
 from __future__ import annotations

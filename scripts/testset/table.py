@@ -64,9 +64,9 @@ def main() -> None:
     settings = {spec.split("=", 1)[0]: load(spec.split("=", 1)[1]) for spec in args.settings}
     columns = []  # (setting, stage, figure)
     for name, rows in settings.items():
-        stages = sorted({stage for _, stage in rows}, key=["pentland", "lambert_fit",
-                                                           "tsai_shah", "learned",
-                                                           "lambert_fit@learned"].index)
+        order = ["pentland", "lambert_fit", "tsai_shah", "learned", "lambert_fit@learned"]
+        stages = sorted({stage for _, stage in rows},
+                        key=lambda st: (order.index(st) if st in order else len(order), st))
         for stage in stages:
             columns.append((name, stage, "heightfield_rel"))
             if any("surface_rel" in r for (_, s), r in rows.items() if s == stage):
