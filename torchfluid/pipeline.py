@@ -659,17 +659,15 @@ class Reconstructor:
             return fluid
         want = self.target_surface(targets, target_offset)
         positions = fluid.positions
-        lo, hi = positions.amin(dim=0), positions.amax(dim=0)
-        periodic = self.solver.box.periodic
+        # the settled footprint along each walled axis, the lowest layer below; the top is free
+        walled = ~torch.tensor(self.solver.box.periodic, device=positions.device)
+        lower = torch.where(walled, positions.amin(dim=0), -math.inf)
+        upper = torch.where(walled, positions.amax(dim=0), math.inf)
+        upper[-1] = math.inf
         for _ in range(SHAPE_PASSES):
             displacement = self.gap_flow(want, self.block.surface(positions, self.columns), 1.0)
-            positions = wrap_positions(
-                positions + displacement.sample(positions), self.solver.box
-            )
-            positions = torch.stack(
-                [positions[:, k].clamp(lo[k], hi[k]) if not periodic[k] else positions[:, k]
-                 for k in range(2)] + [positions[:, 2].clamp_min(lo[2])], dim=1,
-            )
+            moved = positions + displacement.sample(positions)
+            positions = wrap_positions(moved, self.solver.box).clamp(lower, upper)
         return fluid.replace(positions=positions)
 
     @torch.no_grad()
