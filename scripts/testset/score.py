@@ -44,10 +44,9 @@ def overrides(video: Path, entry: dict, stage: str, args) -> list[str]:
            f"video.stop={args.frames}"]
     if args.camera == "given":
         out += entry["camera_set"]
-    out += args.set
     if args.light == "auto":
         out = [o for o in out if not o.startswith("light.")] + ["light=auto"]
-    return out
+    return out + args.set
 
 
 def command(name: str, config: Path, video: Path, out: str, settings: list[str], args) -> list:
