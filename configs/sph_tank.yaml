@@ -28,6 +28,6 @@ sph:
   viscosity: 0.2
 guidance:
   # The tank is at rest when its video starts: its frame 0 is flat, and moving the fluid onto
-  # frame 0's heights would put their error into the particles Eq. 7 follows (6.90 mm with
+  # frame 0's heights would put their error into the particles Eq. 7 follows (6.84 mm with
   # `frame` against 6.62 mm, docs/BENCHMARKS.md "The fluid's start").
   initial_shape: flat
