@@ -13,4 +13,5 @@ guidance:
   w_a: 0.5          # x 1/h
   w_m: 0.015        # x 1/h
   w_flow: 0.0       # no interior flow guidance
+  dt: 0.001         # the paper's guided step: Psi = 40 steps a frame at 25 fps
   initial_shape: flat  # a settled, flat fluid at frame 0

@@ -54,12 +54,16 @@ def test_a_setting_wins_and_unavailable_means_eager():
 
 
 def test_the_run_length_counts_settle_and_guided_steps():
-    cfg = load_config(None, ["guidance.settle_time=0.25", "guidance.settle_dt=0.01"])
+    settle = ["guidance.settle_time=0.25", "guidance.settle_dt=0.01"]
+    cfg = load_config(None, [*settle, "guidance.dt=0.001"])
     info = SourceInfo(input="scene", frames=25, fps=25.0, frame_size=(16, 16), pixel_size=0.01,
                       synthetic=True)
     block = FluidBlock.fit(0.5, 0.4, 0.05, 0.2, 0.0, 2.0, True)  # 10 x 8 x 4 particles
     choice = run_compile_choice(cfg, info, block)
     assert choice.particle_steps == (25 + 25 * 40) * 320  # 0.25 s / 0.01 s + 25 x 40
+    # the default guided step (auto): 15 steps of 2.67 ms at c = 19.8 m/s, h' = 0.05 m
+    auto = run_compile_choice(load_config(None, settle), info, block)
+    assert auto.particle_steps == (25 + 25 * 15) * 320
     unknown = run_compile_choice(cfg, dataclasses.replace(info, frames=None), block)
     assert unknown.particle_steps is None and not unknown.enabled
 

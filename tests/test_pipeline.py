@@ -108,9 +108,10 @@ def test_each_frame_takes_psi_steps(settled):
     state, offset = start.fluid, start.target_offset
     targets = rec.targets(torch.zeros(1, PIXELS, PIXELS), None, offset)
     result = rec.advance_frame(state, 0, targets, offset)
-    assert len(result.steps) == rec.schedule.steps_per_frame == 40
+    psi = rec.schedule.steps_per_frame
+    assert len(result.steps) == psi > 1
     assert result.state.time == pytest.approx(state.time + 0.04)
-    assert result.state.step == state.step + 40
+    assert result.state.step == state.step + psi
 
 
 @pytest.mark.slow

@@ -92,7 +92,7 @@ def bench_pipeline(quick: bool, device: torch.device) -> dict:
 #: The guidance of the paper (Sec. 4), run by ``bench tank`` beside the config's own.
 PAPER_GUIDANCE = [
     "guidance.target_velocity=vertical", "guidance.w_a=0.5", "guidance.w_m=0.015",
-    "guidance.w_flow=0", "guidance.initial_shape=flat",
+    "guidance.w_flow=0", "guidance.initial_shape=flat", "guidance.dt=0.001",
 ]
 #: Jitters of the initial particles for the ground truth's own reproducibility, metres: 10 um
 #: (the chaos floor) and 1 mm (1/30 of the tank's spacing, the size of a reconstruction's error

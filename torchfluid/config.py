@@ -417,9 +417,9 @@ class GuidanceConfig:
         ge=0.0,
     )
     dt: float | Literal["auto"] = param(
-        0.001,
+        "auto",
         "Time step of the guided phase, s (paper: 0.001), or auto: the fewest steps per frame "
-        "with an acoustic Courant number c dt / h' of at most 1.1 (docs/sph.md 'Guided step').",
+        "with an acoustic Courant number c dt / h' of at most 1.1 (docs/sph.md, the guided step).",
         gt=0.0,
     )
     settle_time: float = param(
