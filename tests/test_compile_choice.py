@@ -59,11 +59,15 @@ def test_the_run_length_counts_settle_and_guided_steps():
     info = SourceInfo(input="scene", frames=25, fps=25.0, frame_size=(16, 16), pixel_size=0.01,
                       synthetic=True)
     block = FluidBlock.fit(0.5, 0.4, 0.05, 0.2, 0.0, 2.0, True)  # 10 x 8 x 4 particles
+    # WCSPH settles in steps of c dt / h' = 1.1 (91 of 2.75 ms at c = 19.8 m/s, h' = 0.05 m)
     choice = run_compile_choice(cfg, info, block)
-    assert choice.particle_steps == (25 + 25 * 40) * 320  # 0.25 s / 0.01 s + 25 x 40
-    # the default guided step (auto): 15 steps of 2.67 ms at c = 19.8 m/s, h' = 0.05 m
+    assert choice.particle_steps == (91 + 25 * 40) * 320  # 25 frames x 40 guided steps
+    # the default guided step (auto): 15 steps of 2.67 ms
     auto = run_compile_choice(load_config(None, settle), info, block)
-    assert auto.particle_steps == (25 + 25 * 15) * 320
+    assert auto.particle_steps == (91 + 25 * 15) * 320
+    # DFSPH settles adaptively: counted at its largest step, 0.25 s / 0.01 s
+    dfsph = run_compile_choice(load_config(None, [*settle, "sph.solver=dfsph"]), info, block)
+    assert dfsph.particle_steps == (25 + 25 * 15) * 320
     unknown = run_compile_choice(cfg, dataclasses.replace(info, frames=None), block)
     assert unknown.particle_steps is None and not unknown.enabled
 

@@ -10,9 +10,10 @@ import torch
 from torchfluid.cli import main
 from torchfluid.config import load_config
 from torchfluid.errors import ConfigError
-from torchfluid.guidance.schedule import FrameSchedule
+from torchfluid.guidance.fluid import settle
+from torchfluid.guidance.schedule import FrameSchedule, steps_within
 from torchfluid.heightfield.quality import frame_problem, noise_sigma
-from torchfluid.pipeline import Reconstructor
+from torchfluid.pipeline import Reconstructor, settle_step
 from torchfluid.run import reconstruct
 from torchfluid.runtime import read_json
 
@@ -100,6 +101,26 @@ def test_settled_block_is_at_rest_at_the_rest_level(settled):
     assert surface.mean().item() == pytest.approx(0.0, abs=0.1 * rec.block.spacing)
     # Eq. 3's coverage reaches 1 about a quarter of h below the surface.
     assert 0.1 * rec.block.h < start.target_offset < 0.6 * rec.block.h
+
+
+@pytest.mark.slow
+def test_the_settle_in_acoustic_steps_matches_the_adaptive_one(settled):
+    """The settle's fixed steps (c dt / h' = 1.1) against the solver's adaptive steps at
+    sph.cfl = 0.4 from the same lattice: the same rest state, in under half the steps."""
+    rec, start = settled
+    step = settle_step(rec.cfg, rec.block)
+    g = rec.cfg.guidance
+    assert steps_within(g.settle_time, step) < 0.5 * g.settle_time / rec.solver.stable_dt(0, 0)
+    lattice = rec.solver.initial_state(rec.block.lattice())
+    adaptive = settle(rec.solver, lattice, g)
+    fixed = settle(rec.solver, lattice, g, dt=step)
+    assert fixed.time == pytest.approx(adaptive.time) and torch.equal(fixed.positions,
+                                                                      start.fluid.positions)
+    assert fixed.velocities.norm(dim=1).max().item() < 0.02
+    spacing = rec.block.spacing
+    gap = rec.surface(fixed) - rec.surface(adaptive)
+    assert gap.abs().max().item() < 0.002 * spacing  # measured 1e-4
+    assert (fixed.positions - adaptive.positions).norm(dim=1).max().item() < 0.005 * spacing
 
 
 @pytest.mark.slow

@@ -426,7 +426,10 @@ class GuidanceConfig:
         0.25, "Simulated seconds of unguided settling (five settle_damping_time).", ge=0.0
     )
     settle_dt: float = param(
-        0.01, "Largest settling step, s (paper: 0.01; CFL still applies).", gt=0
+        0.01,
+        "Largest settling step, s (paper: 0.01). WCSPH settles in equal steps of at most this "
+        "and of c dt / h' <= 1.1 (torchfluid.pipeline.settle_step); DFSPH in adaptive ones.",
+        gt=0,
     )
     settle_damping_time: float = param(
         0.05, "Time constant tau of the drag -v/tau applied while settling, s.", gt=0.0

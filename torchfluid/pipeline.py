@@ -37,7 +37,7 @@ from torchfluid.grid import sample_grid
 from torchfluid.guidance.flow import FlowField, deadbeat_flow, flow_acceleration
 from torchfluid.guidance.fluid import FluidBlock, block_from_config, make_solver, settle
 from torchfluid.guidance.forces import GuidanceForces, GuidanceWeights, guidance_acceleration
-from torchfluid.guidance.schedule import FrameSchedule
+from torchfluid.guidance.schedule import FrameSchedule, steps_within
 from torchfluid.guidance.sizing import choose_size
 from torchfluid.guidance.targets import (
     TargetParticles,
@@ -388,15 +388,21 @@ def light_warnings(estimate: LightEstimate, tolerance_deg: float = 5.0) -> list[
     return warnings
 
 
-#: ``guidance.dt: auto``: the largest acoustic Courant number ``c dt / h'`` of a guided step. Both
-#: stability maps (docs/BENCHMARKS.md "Stability maps") hold every guided cell stable up to 1.1
-#: and lose every one from 2.2 on; the dam break's edge is 1.6-3.2.
+#: ``guidance.dt: auto`` and the settle: the largest acoustic Courant number ``c dt / h'`` of a
+#: step. Both stability maps (docs/BENCHMARKS.md "Stability maps") hold every guided cell stable
+#: up to 1.1 and lose every one from 2.2 on; the dam break's edge is 1.6-3.2.
 GUIDED_COURANT = 1.1
+
+
+def acoustic_step(cfg: Config, block: FluidBlock) -> float:
+    """The longest step of ``block`` with ``c dt / h'`` at most :data:`GUIDED_COURANT`, s."""
+    h_prime = 0.5 * cfg.sph.smoothing_ratio * block.spacing
+    return GUIDED_COURANT * h_prime / sound_speed(cfg.sph, block.depth)
 
 
 def frame_schedule(cfg: Config, fps: float, block: FluidBlock) -> FrameSchedule:
     """The guided steps per frame of ``block`` in a video at ``fps``: ``guidance.dt``, or for
-    ``auto`` the fewest steps with ``c dt / h'`` at most :data:`GUIDED_COURANT`.
+    ``auto`` the fewest steps of at most :func:`acoustic_step`.
 
     Example:
         >>> from torchfluid.config import load_config
@@ -408,9 +414,24 @@ def frame_schedule(cfg: Config, fps: float, block: FluidBlock) -> FrameSchedule:
     g = cfg.guidance
     if g.dt != "auto":
         return FrameSchedule.from_rates(fps, g.dt, g.interpolate)
-    c = sound_speed(cfg.sph, block.depth)
-    h_prime = 0.5 * cfg.sph.smoothing_ratio * block.spacing
-    return FrameSchedule.within(fps, GUIDED_COURANT * h_prime / c, g.interpolate)
+    return FrameSchedule.within(fps, acoustic_step(cfg, block), g.interpolate)
+
+
+def settle_step(cfg: Config, block: FluidBlock) -> float | None:
+    """The fixed step of the settle: at most ``guidance.settle_dt`` and :func:`acoustic_step`
+    (the lattice released under the settle's drag is as stable there as a guided fluid, and
+    settles to the same state as at ``sph.cfl``'s adaptive steps); None for DFSPH, whose
+    adaptive step is bounded by the flow, not by the speed of sound.
+
+    Example:
+        >>> from torchfluid.config import load_config
+        >>> block = FluidBlock.fit(1.0, 1.0, 0.05, 0.2, 0.0, 2.0, True)
+        >>> round(settle_step(load_config(None), block), 5)  # 91 steps for the 0.25 s settle
+        0.00278
+    """
+    if cfg.sph.solver == "dfsph":
+        return None
+    return min(cfg.guidance.settle_dt, acoustic_step(cfg, block))
 
 
 def run_compile_choice(cfg: Config, info: SourceInfo, block: FluidBlock) -> CompileChoice:
@@ -420,7 +441,9 @@ def run_compile_choice(cfg: Config, info: SourceInfo, block: FluidBlock) -> Comp
     steps = None
     if info.frames is not None:
         schedule = frame_schedule(cfg, info.fps, block)
-        settle = math.ceil(cfg.guidance.settle_time / cfg.guidance.settle_dt)
+        g = cfg.guidance
+        step = settle_step(cfg, block)
+        settle = steps_within(g.settle_time, g.settle_dt if step is None else step)
         steps = settle + info.frames * schedule.steps_per_frame
     return choose_compile(
         cfg.sph.compile, None if steps is None else steps * particles, compile_cache_warm(),
@@ -541,7 +564,8 @@ class Reconstructor:
         truth (so that particles match by index); the target offset is measured on it."""
         if positions is None:
             x = self.block.lattice(self.device)
-            fluid = settle(self.solver, self.solver.initial_state(x), self.cfg.guidance)
+            fluid = settle(self.solver, self.solver.initial_state(x), self.cfg.guidance,
+                           dt=settle_step(self.cfg, self.block))
         else:
             fluid = self.solver.initial_state(positions.to(self.device, self.solver.dtype))
         offset = self.covered_depth(fluid)

@@ -10,6 +10,7 @@ from torch import Tensor
 
 from torchfluid.config import Config, GuidanceConfig
 from torchfluid.errors import ConfigError
+from torchfluid.guidance.schedule import steps_within
 from torchfluid.sph.neighbors import Box
 from torchfluid.sph.solver import ExternalAcceleration, StepCache, WCSPHSolver
 from torchfluid.sph.solvers import make_solver as make_sph_solver
@@ -182,6 +183,8 @@ def settle(
     pull: ExternalAcceleration | None = None,
     seconds: float | None = None,
     dt_max: float | None = None,
+    *,
+    dt: float | None = None,
 ) -> FluidState:
     """Let the fluid reach equilibrium: ``cfg.settle_time`` seconds in steps of at most
     ``cfg.settle_dt`` (the stability bound still applies), under a drag ``-v / tau``.
@@ -189,11 +192,13 @@ def settle(
     Settling only prepares the initial state: the drag removes the acoustic and sloshing
     oscillations of a lattice released under gravity, which artificial viscosity alone damps
     over many seconds. ``pull`` adds an external acceleration (the pre-roll's held targets), and
-    ``seconds`` / ``dt_max`` replace the config's duration and step. The steps start from
-    ``state`` alone (no :class:`~torchfluid.sph.solver.StepCache`); :func:`settle_with_cache`
-    also returns the cache to continue from.
+    ``seconds`` / ``dt_max`` replace the config's duration and step. ``dt`` takes fixed steps of
+    at most ``dt`` instead (the solver's adaptive bound does not shorten them; its guard halves a
+    step that fails), as the guided phase does. The steps start from ``state`` alone (no
+    :class:`~torchfluid.sph.solver.StepCache`); :func:`settle_with_cache` also returns the cache
+    to continue from.
     """
-    return settle_with_cache(solver, state, cfg, pull, seconds, dt_max)[0]
+    return settle_with_cache(solver, state, cfg, pull, seconds, dt_max, dt=dt)[0]
 
 
 def settle_with_cache(
@@ -204,6 +209,7 @@ def settle_with_cache(
     seconds: float | None = None,
     dt_max: float | None = None,
     *,
+    dt: float | None = None,
     cache: StepCache | None = None,
 ) -> tuple[FluidState, StepCache | None]:
     """:func:`settle`, starting from ``cache`` (None: from ``state`` alone) and returning the
@@ -217,11 +223,17 @@ def settle_with_cache(
         a = s.velocities * (-rate)
         return a if pull is None else a + pull(s, densities)
 
-    state, cache, _ = solver.advance(
-        state, seconds, dt_max=cfg.settle_dt if dt_max is None else dt_max,
-        external_acceleration=drag, cache=cache,
-    )
-    return state, cache
+    if dt is None:
+        state, cache, _ = solver.advance(
+            state, seconds, dt_max=cfg.settle_dt if dt_max is None else dt_max,
+            external_acceleration=drag, cache=cache,
+        )
+        return state, cache
+    steps = steps_within(seconds, dt)
+    t_end = state.time + seconds
+    for _ in range(steps):
+        state, cache, _ = solver.step(state, cache, seconds / steps, drag)
+    return state.replace(time=t_end, densities=state.densities), cache
 
 
 def block_from_config(cfg: Config, extent_x: float, extent_y: float) -> FluidBlock:

@@ -60,7 +60,7 @@ class FrameSchedule:
         if fps <= 0:
             raise ConfigError(f"video frame rate must be > 0, got {fps}")
         interval = 1.0 / fps
-        steps = max(1, math.ceil(interval / dt_max - 1e-9))
+        steps = steps_within(interval, dt_max)
         return cls(interval, steps, interval / steps, interpolate)
 
     def target_weight(self, elapsed: float) -> float:
@@ -68,3 +68,12 @@ class FrameSchedule:
         if not self.interpolate:
             return 1.0
         return min(1.0, elapsed / self.frame_interval)
+
+
+def steps_within(duration: float, dt_max: float) -> int:
+    """The fewest equal steps of at most ``dt_max`` that cover ``duration`` seconds.
+
+    >>> steps_within(0.04, 0.001), steps_within(0.25, 0.0026667)
+    (40, 94)
+    """
+    return max(1, math.ceil(duration / dt_max - 1e-9))
