@@ -68,6 +68,8 @@ def test_the_run_length_counts_settle_and_guided_steps():
     # DFSPH settles adaptively: counted at its largest step, 0.25 s / 0.01 s
     dfsph = run_compile_choice(load_config(None, [*settle, "sph.solver=dfsph"]), info, block)
     assert dfsph.particle_steps == (25 + 25 * 15) * 320
+    unsettled = run_compile_choice(load_config(None, ["guidance.settle_time=0"]), info, block)
+    assert unsettled.particle_steps == 25 * 15 * 320
     unknown = run_compile_choice(cfg, dataclasses.replace(info, frames=None), block)
     assert unknown.particle_steps is None and not unknown.enabled
 

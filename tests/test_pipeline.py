@@ -13,9 +13,10 @@ from torchfluid.errors import ConfigError
 from torchfluid.guidance.fluid import settle
 from torchfluid.guidance.schedule import FrameSchedule, steps_within
 from torchfluid.heightfield.quality import frame_problem, noise_sigma
-from torchfluid.pipeline import Reconstructor, settle_step
+from torchfluid.pipeline import Reconstructor, acoustic_step, settle_step
 from torchfluid.run import reconstruct
 from torchfluid.runtime import read_json
+from torchfluid.sph.state import FluidState
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 GENTLE = CONFIG_DIR / "gentle_waves.yaml"
@@ -110,17 +111,37 @@ def test_the_settle_in_acoustic_steps_matches_the_adaptive_one(settled):
     rec, start = settled
     step = settle_step(rec.cfg, rec.block)
     g = rec.cfg.guidance
-    assert steps_within(g.settle_time, step) < 0.5 * g.settle_time / rec.solver.stable_dt(0, 0)
     lattice = rec.solver.initial_state(rec.block.lattice())
     adaptive = settle(rec.solver, lattice, g)
     fixed = settle(rec.solver, lattice, g, dt=step)
-    assert fixed.time == pytest.approx(adaptive.time) and torch.equal(fixed.positions,
-                                                                      start.fluid.positions)
+    assert torch.equal(fixed.positions, start.fluid.positions)  # what a run starts from
+    assert fixed.time == pytest.approx(adaptive.time) == g.settle_time
+    assert fixed.step == steps_within(g.settle_time, step) < 0.5 * adaptive.step
     assert fixed.velocities.norm(dim=1).max().item() < 0.02
     spacing = rec.block.spacing
     gap = rec.surface(fixed) - rec.surface(adaptive)
     assert gap.abs().max().item() < 0.002 * spacing  # measured 1e-4
     assert (fixed.positions - adaptive.positions).norm(dim=1).max().item() < 0.005 * spacing
+
+
+class HalvingSolver:
+    """Takes the step asked for, except the first, which its guard halves."""
+
+    def __init__(self) -> None:
+        self.asked = []
+
+    def step(self, state, cache, dt, external):
+        self.asked.append(dt)
+        taken = dt / 2 if len(self.asked) == 1 else dt
+        return state.replace(time=state.time + taken, step=state.step + 1), cache, None
+
+
+def test_the_settle_makes_up_a_step_the_guard_halved():
+    solver = HalvingSolver()
+    state = FluidState(torch.zeros(4, 3), torch.zeros(4, 3))
+    settled = settle(solver, state, tiny_config().guidance, seconds=0.01, dt=0.0025)
+    assert settled.time == pytest.approx(0.01)
+    assert solver.asked == pytest.approx([0.0025] * 4 + [0.00125])  # four planned, one more
 
 
 @pytest.mark.slow
@@ -130,7 +151,8 @@ def test_each_frame_takes_psi_steps(settled):
     targets = rec.targets(torch.zeros(1, PIXELS, PIXELS), None, offset)
     result = rec.advance_frame(state, 0, targets, offset)
     psi = rec.schedule.steps_per_frame
-    assert len(result.steps) == psi > 1
+    assert psi == steps_within(0.04, acoustic_step(rec.cfg, rec.block))  # guidance.dt: auto
+    assert len(result.steps) == psi
     assert result.state.time == pytest.approx(state.time + 0.04)
     assert result.state.step == state.step + psi
 

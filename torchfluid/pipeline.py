@@ -434,6 +434,16 @@ def settle_step(cfg: Config, block: FluidBlock) -> float | None:
     return min(cfg.guidance.settle_dt, acoustic_step(cfg, block))
 
 
+def settle_steps(cfg: Config, block: FluidBlock) -> int:
+    """The steps the settle of ``block`` takes (for DFSPH: at its largest step,
+    ``guidance.settle_dt``), 0 without a settle; a step the guard halves adds one."""
+    g = cfg.guidance
+    if g.settle_time <= 0:
+        return 0
+    step = settle_step(cfg, block)
+    return steps_within(g.settle_time, g.settle_dt if step is None else step)
+
+
 def run_compile_choice(cfg: Config, info: SourceInfo, block: FluidBlock) -> CompileChoice:
     """:func:`~torchfluid.runtime.choose_compile` for a run of ``block`` over the input's frames
     (the settle's steps and the guided steps, at most their ``dt``)."""
@@ -441,10 +451,7 @@ def run_compile_choice(cfg: Config, info: SourceInfo, block: FluidBlock) -> Comp
     steps = None
     if info.frames is not None:
         schedule = frame_schedule(cfg, info.fps, block)
-        g = cfg.guidance
-        step = settle_step(cfg, block)
-        settle = steps_within(g.settle_time, g.settle_dt if step is None else step)
-        steps = settle + info.frames * schedule.steps_per_frame
+        steps = settle_steps(cfg, block) + info.frames * schedule.steps_per_frame
     return choose_compile(
         cfg.sph.compile, None if steps is None else steps * particles, compile_cache_warm(),
         compile_available(),
@@ -710,7 +717,7 @@ class Reconstructor:
         pairs = TargetPairs(self.weights.h, PAIR_SKIN * self.weights.h, self.solver.box)
         guide = guidance_hook(held, self.weights, self.solver, pairs, [])
         rolled = settle(self.solver, fluid, g, pull=guide, seconds=g.preroll_time,
-                        dt_max=self.schedule.dt)
+                        dt=self.schedule.dt)
         return rolled.replace(time=fluid.time, step=fluid.step)
 
     def interior_flow(

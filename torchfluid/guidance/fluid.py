@@ -186,15 +186,17 @@ def settle(
     *,
     dt: float | None = None,
 ) -> FluidState:
-    """Let the fluid reach equilibrium: ``cfg.settle_time`` seconds in steps of at most
-    ``cfg.settle_dt`` (the stability bound still applies), under a drag ``-v / tau``.
+    """Let the fluid reach equilibrium: ``cfg.settle_time`` seconds in adaptive steps of at most
+    ``cfg.settle_dt`` (the stability bound still applies), or in fixed steps of at most ``dt``,
+    under a drag ``-v / tau``.
 
     Settling only prepares the initial state: the drag removes the acoustic and sloshing
     oscillations of a lattice released under gravity, which artificial viscosity alone damps
     over many seconds. ``pull`` adds an external acceleration (the pre-roll's held targets), and
-    ``seconds`` / ``dt_max`` replace the config's duration and step. ``dt`` takes fixed steps of
-    at most ``dt`` instead (the solver's adaptive bound does not shorten them; its guard halves a
-    step that fails), as the guided phase does. The steps start from ``state`` alone (no
+    ``seconds`` / ``dt_max`` replace the config's duration and step. ``dt`` takes equal steps of
+    at most ``dt`` instead (``dt_max`` is then not used), as the guided phase does: the solver's
+    adaptive bound does not shorten them, its guard halves a step that fails, and further steps
+    make up the time. The steps start from ``state`` alone (no
     :class:`~torchfluid.sph.solver.StepCache`); :func:`settle_with_cache` also returns the cache
     to continue from.
     """
@@ -229,11 +231,12 @@ def settle_with_cache(
             external_acceleration=drag, cache=cache,
         )
         return state, cache
-    steps = steps_within(seconds, dt)
-    t_end = state.time + seconds
-    for _ in range(steps):
-        state, cache, _ = solver.step(state, cache, seconds / steps, drag)
-    return state.replace(time=t_end, densities=state.densities), cache
+    step = seconds / steps_within(seconds, dt)
+    start = state.time
+    while state.time - start < seconds * (1 - 1e-6):  # a step the guard halved is made up
+        remaining = start + seconds - state.time
+        state, cache, _ = solver.step(state, cache, min(step, remaining), drag)
+    return state, cache
 
 
 def block_from_config(cfg: Config, extent_x: float, extent_y: float) -> FluidBlock:

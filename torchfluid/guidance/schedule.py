@@ -73,7 +73,7 @@ class FrameSchedule:
 def steps_within(duration: float, dt_max: float) -> int:
     """The fewest equal steps of at most ``dt_max`` that cover ``duration`` seconds.
 
-    >>> steps_within(0.04, 0.001), steps_within(0.25, 0.0026667)
-    (40, 94)
+    >>> steps_within(0.04, 0.001), steps_within(0.25, 0.00275)  # a frame; a settle
+    (40, 91)
     """
     return max(1, math.ceil(duration / dt_max - 1e-9))

@@ -798,8 +798,8 @@ class WCSPHSolver:
         """Adaptive steps (each at most ``dt_max``) until ``duration`` seconds have passed.
 
         The last step is shortened to land on ``state.time + duration``. ``callback(state, stats)``
-        runs after every step (logging). Use ``dt_max=0.01`` for settling, ``dt_max=0.001`` for
-        guided steps (the stability bound still applies). Each step hands its cache to the next;
+        runs after every step (logging). A large ``dt_max`` (0.01 s) lets the stability bound
+        choose every step, as the validations do. Each step hands its cache to the next;
         ``cache`` is the one to start from (None: from ``state`` alone, as :meth:`step`).
 
         Returns:
