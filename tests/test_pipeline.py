@@ -16,7 +16,7 @@ from torchfluid.heightfield.quality import frame_problem, noise_sigma
 from torchfluid.pipeline import Reconstructor, acoustic_step, settle_step
 from torchfluid.run import reconstruct
 from torchfluid.runtime import read_json
-from torchfluid.sph.state import FluidState
+from torchfluid.sph.solver import WCSPHSolver
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 GENTLE = CONFIG_DIR / "gentle_waves.yaml"
@@ -124,21 +124,22 @@ def test_the_settle_in_acoustic_steps_matches_the_adaptive_one(settled):
     assert (fixed.positions - adaptive.positions).norm(dim=1).max().item() < 0.005 * spacing
 
 
-class HalvingSolver:
-    """Takes the step asked for, except the first, which its guard halves."""
+class HalvingSolver(WCSPHSolver):
+    """A solver whose first step is halved, as its guard halves a step that fails."""
 
     def __init__(self) -> None:
+        super().__init__((0.0, 0.0), (0.1, 0.1), spacing=0.02)
         self.asked = []
 
-    def step(self, state, cache, dt, external):
+    def step(self, state, cache=None, dt=None, external_acceleration=None, **kwargs):
         self.asked.append(dt)
         taken = dt / 2 if len(self.asked) == 1 else dt
-        return state.replace(time=state.time + taken, step=state.step + 1), cache, None
+        return super().step(state, cache, taken, external_acceleration, **kwargs)
 
 
 def test_the_settle_makes_up_a_step_the_guard_halved():
     solver = HalvingSolver()
-    state = FluidState(torch.zeros(4, 3), torch.zeros(4, 3))
+    state = solver.initial_state(solver.lattice((0.0, 0.0), (0.1, 0.04)))
     settled = settle(solver, state, tiny_config().guidance, seconds=0.01, dt=0.0025)
     assert settled.time == pytest.approx(0.01)
     assert solver.asked == pytest.approx([0.0025] * 4 + [0.00125])  # four planned, one more

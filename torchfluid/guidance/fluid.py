@@ -225,17 +225,11 @@ def settle_with_cache(
         a = s.velocities * (-rate)
         return a if pull is None else a + pull(s, densities)
 
-    if dt is None:
-        state, cache, _ = solver.advance(
-            state, seconds, dt_max=cfg.settle_dt if dt_max is None else dt_max,
-            external_acceleration=drag, cache=cache,
-        )
-        return state, cache
-    step = seconds / steps_within(seconds, dt)
-    start = state.time
-    while state.time - start < seconds * (1 - 1e-6):  # a step the guard halved is made up
-        remaining = start + seconds - state.time
-        state, cache, _ = solver.step(state, cache, min(step, remaining), drag)
+    state, cache, _ = solver.advance(
+        state, seconds, dt_max=cfg.settle_dt if dt_max is None else dt_max,
+        external_acceleration=drag, dt=None if dt is None else seconds / steps_within(seconds, dt),
+        cache=cache,
+    )
     return state, cache
 
 

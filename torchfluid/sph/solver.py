@@ -792,10 +792,13 @@ class WCSPHSolver:
         dt_max: float | None = None,
         external_acceleration: ExternalAcceleration | None = None,
         *,
+        dt: float | None = None,
         callback: Callable[[FluidState, StepStats], None] | None = None,
         cache: StepCache | None = None,
     ) -> tuple[FluidState, StepCache | None, list[StepStats]]:
-        """Adaptive steps (each at most ``dt_max``) until ``duration`` seconds have passed.
+        """Adaptive steps (each at most ``dt_max``) until ``duration`` seconds have passed, or
+        fixed steps of ``dt`` (the adaptive bound does not shorten them; a step the guard halves
+        is made up by the steps after it).
 
         The last step is shortened to land on ``state.time + duration``. ``callback(state, stats)``
         runs after every step (logging). A large ``dt_max`` (0.01 s) lets the stability bound
@@ -818,15 +821,22 @@ class WCSPHSolver:
         """
         if not (duration >= 0 and math.isfinite(duration)):
             raise ValueError(f"duration must be a finite number >= 0, got {duration}")
+        if dt is not None and not (dt > 0 and math.isfinite(dt)):
+            raise ValueError(f"dt must be a finite number > 0, got {dt}")
         cap = self.config.dt_max if dt_max is None else float(dt_max)
         t_end = state.time + duration
         history: list[StepStats] = []
         eps = 1e-9 * max(1.0, abs(t_end))
         while state.time < t_end - eps:
             remaining = t_end - state.time
-            state, cache, stats = self.step(
-                state, cache, None, external_acceleration, dt_max=min(cap, remaining)
-            )
+            if dt is None:
+                state, cache, stats = self.step(
+                    state, cache, None, external_acceleration, dt_max=min(cap, remaining)
+                )
+            else:
+                state, cache, stats = self.step(
+                    state, cache, min(dt, remaining), external_acceleration
+                )
             if abs(t_end - state.time) <= eps:
                 state = state.replace(time=t_end, densities=state.densities)
             history.append(stats)
