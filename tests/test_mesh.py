@@ -11,7 +11,14 @@ import trimesh
 from torchfluid.config import load_config
 from torchfluid.guidance.fluid import FluidBlock
 from torchfluid.io.ply import write_mesh_ply
-from torchfluid.mesh import MeshSettings, SurfaceMesh, flat_iso_level, reconstruct_mesh, top_surface
+from torchfluid.mesh import (
+    MeshProcess,
+    MeshSettings,
+    SurfaceMesh,
+    flat_iso_level,
+    reconstruct_mesh,
+    top_surface,
+)
 from torchfluid.metrics import rmse
 from torchfluid.pipeline import Reconstructor
 
@@ -51,6 +58,23 @@ def test_the_mesh_is_the_same_every_time():
         again = reconstruct_mesh(fluid, settings, (12 * S, 12 * S))
         assert np.array_equal(again.vertices, first.vertices)
         assert np.array_equal(again.faces, first.faces)
+
+
+def test_a_mesh_process_makes_the_same_meshes_and_reports_what_failed():
+    """The run's child process (python -m torchfluid.splashsurf) meshes bit for bit as this one,
+    hands an error back as one line, and goes on meshing after it."""
+    gen = torch.Generator().manual_seed(1)
+    fluid = lattice(10, 10, 4) + 0.1 * S * torch.rand(400, 3, generator=gen, dtype=torch.float64)
+    settings = MeshSettings.for_fluid(S, 2 * S)
+    here = reconstruct_mesh(fluid, settings, (10 * S, 10 * S))
+    with MeshProcess() as process:
+        there = reconstruct_mesh(fluid, settings, (10 * S, 10 * S), process)
+        assert np.array_equal(there.vertices, here.vertices)
+        assert np.array_equal(there.faces, here.faces)
+        with pytest.raises(RuntimeError, match="splashsurf failed: TypeError"):
+            process.mesh(fluid.numpy(), {"no_such_argument": 1.0})
+        closed = reconstruct_mesh(lattice(4, 4, 3), settings, process=process)
+        assert closed.closed
 
 
 def test_two_blocks_give_two_closed_pieces():

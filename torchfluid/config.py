@@ -585,11 +585,10 @@ class OutputConfig:
         " and score it: metrics/mesh_surface_rmse.",
     )
     background: bool = param(
-        False,
-        "Write files, events, metrics.json and checkpoints on a background thread, in order, "
-        "while the next frame is reconstructed: for slow disks; on a local disk the writer "
-        "holds Python's lock the frame loop needs and costs more than it saves "
-        "(docs/BENCHMARKS.md 'Speed of the main job').",
+        True,
+        "Finish each frame on a second thread while the next one is simulated: its mesh, "
+        "metrics row, views, files, events, metrics.json and checkpoint, in order "
+        "(docs/BENCHMARKS.md 'Speed of the main job'). false does it all in the frame loop.",
     )
     video_max_width: int = param(
         3840,

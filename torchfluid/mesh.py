@@ -41,12 +41,17 @@ from __future__ import annotations
 
 import functools
 import math
+import pickle
+import subprocess
+import sys
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
-import pysplashsurf
 import torch
 from torch import Tensor
+
+from torchfluid.splashsurf import splashsurf_mesh
 
 #: The lattice :func:`flat_iso_level` calibrates on: cells per side and layers (in kernel radii,
 #: at least) of a periodic block.
@@ -127,7 +132,8 @@ def _periodic_images(points: np.ndarray, extent: tuple[float, float], reach: flo
 
 
 def reconstruct_mesh(
-    positions: Tensor, settings: MeshSettings, periodic_extent: tuple[float, float] | None = None
+    positions: Tensor, settings: MeshSettings, periodic_extent: tuple[float, float] | None = None,
+    process: MeshProcess | None = None,
 ) -> SurfaceMesh:
     """The surface mesh of the particles at ``positions`` (N, 3).
 
@@ -136,6 +142,7 @@ def reconstruct_mesh(
         settings: splashsurf's parameters (:meth:`MeshSettings.for_fluid`).
         periodic_extent: ``(ex, ey)`` of a patch periodic in x and y (open water): the particles
             are continued across its sides and the mesh is cut at them; None: not periodic.
+        process: the :class:`MeshProcess` to mesh in; None: in this process.
 
     Returns:
         The mesh (no faces where there are no particles).
@@ -145,24 +152,83 @@ def reconstruct_mesh(
         return SurfaceMesh(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int64))
     r = settings.particle_radius
     # reconstruction_pipeline takes the smoothing length and the cube size in particle radii
-    common = dict(
+    arguments: dict[str, Any] = dict(
         particle_radius=r, smoothing_length=settings.smoothing_length / r,
         cube_size=settings.cube_size / r, iso_surface_threshold=settings.iso_level,
         multi_threading=False,
     )
-    if periodic_extent is None:
-        mesh = pysplashsurf.reconstruction_pipeline(points, **common)[0].mesh
-    else:
+    if periodic_extent is not None:
         ex, ey = periodic_extent
         points = _periodic_images(points, (ex, ey), 2.0 * settings.smoothing_length)
         z_lo, z_hi = points[:, 2].min() - 1.0, points[:, 2].max() + 1.0
-        mesh = pysplashsurf.reconstruction_pipeline(
-            points, mesh_aabb_min=[0.0, 0.0, z_lo], mesh_aabb_max=[ex, ey, z_hi],
-            mesh_aabb_clamp_vertices=True, **common,
-        )[0].mesh
-    return SurfaceMesh(
-        np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.triangles, dtype=np.int64)
-    )
+        arguments.update(mesh_aabb_min=[0.0, 0.0, z_lo], mesh_aabb_max=[ex, ey, z_hi],
+                         mesh_aabb_clamp_vertices=True)
+    mesh = splashsurf_mesh if process is None else process.mesh
+    return SurfaceMesh(*mesh(points, arguments))
+
+
+class MeshProcess:
+    """splashsurf in a child process (``python -m torchfluid.splashsurf``), for meshes made on a
+    thread beside other Python work: pysplashsurf holds the interpreter lock while it runs, the
+    child holds its own. The meshes are those of the same call in this process, bit for bit.
+
+    The child starts at the first mesh and runs in a session of its own (a Ctrl-C meant for the
+    run does not stop it before the run's last frames are meshed); it ends at :meth:`close` or
+    when this process dies (its input closes). Use one from one thread at a time.
+
+    >>> s = 0.05
+    >>> g = (torch.arange(6.0) + 0.5) * s
+    >>> block = torch.stack(torch.meshgrid(g, g, g[:3], indexing="ij"), -1).reshape(-1, 3)
+    >>> settings = MeshSettings.for_fluid(s, 2 * s)
+    >>> with MeshProcess() as process:
+    ...     mesh = reconstruct_mesh(block, settings, process=process)
+    >>> np.array_equal(mesh.faces, reconstruct_mesh(block, settings).faces)
+    True
+    """
+
+    def __init__(self) -> None:
+        self._child: subprocess.Popen | None = None
+
+    def mesh(self, points: np.ndarray, arguments: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`~torchfluid.splashsurf.splashsurf_mesh` of ``points`` in the child."""
+        if self._child is None:
+            self._child = subprocess.Popen(
+                [sys.executable, "-m", "torchfluid.splashsurf"], stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE, start_new_session=True,
+            )
+        child = self._child
+        assert child.stdin is not None and child.stdout is not None
+        try:
+            pickle.dump((points, arguments), child.stdin, protocol=pickle.HIGHEST_PROTOCOL)
+            child.stdin.flush()
+            reply = pickle.load(child.stdout)
+        except (BrokenPipeError, EOFError) as exc:
+            self.close()
+            raise RuntimeError(
+                f"the mesh process (python -m torchfluid.splashsurf) ended with exit code "
+                f"{child.returncode} before answering"
+            ) from exc
+        if reply[0] == "error":
+            raise RuntimeError(f"splashsurf failed: {reply[1]}")
+        return reply[1], reply[2]
+
+    def close(self) -> None:
+        """End the child (further calls start a new one)."""
+        child, self._child = self._child, None
+        if child is not None:
+            assert child.stdin is not None and child.stdout is not None
+            try:
+                child.stdin.close()
+            except BrokenPipeError:
+                pass
+            child.wait()
+            child.stdout.close()
+
+    def __enter__(self) -> MeshProcess:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 @functools.lru_cache(maxsize=16)

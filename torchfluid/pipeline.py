@@ -62,7 +62,7 @@ from torchfluid.heightfield.two_scale import TwoScale
 from torchfluid.imaging import ImageModel, Light
 from torchfluid.io.source import SourceInfo
 from torchfluid.memory import FLUID_ADVICE, MemoryBudget, fluid_bytes
-from torchfluid.mesh import MeshSettings, SurfaceMesh, reconstruct_mesh, top_surface
+from torchfluid.mesh import MeshProcess, MeshSettings, SurfaceMesh, reconstruct_mesh, top_surface
 from torchfluid.render.views import PatchView
 from torchfluid.runtime import CompileChoice, choose_compile
 from torchfluid.sph import compile_available, compile_cache_warm
@@ -829,11 +829,11 @@ class Reconstructor:
         b, m = self.block, self.cfg.mesh
         return MeshSettings.for_fluid(b.spacing, b.h, m.iso_level, m.cube_size)
 
-    def surface_mesh(self, fluid: FluidState) -> SurfaceMesh:
+    def surface_mesh(self, fluid: FluidState, process: MeshProcess | None = None) -> SurfaceMesh:
         """The surface mesh of the fluid (open water: cut at the patch's sides, which it
-        tiles)."""
+        tiles), made in ``process`` when given (:class:`~torchfluid.mesh.MeshProcess`)."""
         periodic = (self.extent_x, self.extent_y) if self.cfg.sph.periodic else None
-        return reconstruct_mesh(fluid.positions, self.mesh_settings(), periodic)
+        return reconstruct_mesh(fluid.positions, self.mesh_settings(), periodic, process)
 
     def mesh_surface(self, mesh: SurfaceMesh) -> Tensor:
         """(M,) the height (absolute z) of the mesh's top over the target columns, NaN where no

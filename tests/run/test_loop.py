@@ -22,11 +22,11 @@ from tensorboard.backend.event_processing.plugin_event_accumulator import (
 )
 from tensorboard.plugins.hparams import plugin_data_pb2
 
-import torchfluid.run.loop as loop
 import torchfluid.run.outputs as outputs
 from torchfluid.cli import main
 from torchfluid.config import load_config
 from torchfluid.io.ply import read_ply
+from torchfluid.pipeline import Reconstructor
 from torchfluid.render.views import CAPTION_HEIGHT, PANEL_SIZE
 from torchfluid.run import checkpoints, load_checkpoint, reconstruct
 
@@ -249,14 +249,15 @@ def test_killed_run_resumes(config_file, straight, tmp_path):
 def test_sigint_finishes_the_frame_then_resume(config_file, straight, tmp_path, monkeypatch,
                                                capsys):
     run = tmp_path / "run"
-    frame_metrics = loop.frame_metrics
+    reconstruct_frame = Reconstructor.reconstruct_frame
 
-    def interrupt_on_frame_1(rec, result, *args):
+    def interrupt_on_frame_1(rec, *args):
+        state, result = reconstruct_frame(rec, *args)
         if result.frame == 1:
             os.kill(os.getpid(), signal.SIGINT)  # arrives mid-frame, before its files
-        return frame_metrics(rec, result, *args)
+        return state, result
 
-    monkeypatch.setattr(loop, "frame_metrics", interrupt_on_frame_1)
+    monkeypatch.setattr(Reconstructor, "reconstruct_frame", interrupt_on_frame_1)
     args = ["reconstruct", str(config_file), "--out", str(run)]
     assert main(args) == 130
     message = capsys.readouterr().err.strip().splitlines()[-1]
@@ -265,7 +266,7 @@ def test_sigint_finishes_the_frame_then_resume(config_file, straight, tmp_path, 
     assert metrics["status"] == "interrupted" and len(metrics["frames"]) == 2
     assert load_checkpoint(checkpoints(run)[-1])["frames_done"] == 2
     assert cv2.VideoCapture(str(run / "render.mp4")).get(cv2.CAP_PROP_FRAME_COUNT) == 2
-    monkeypatch.setattr(loop, "frame_metrics", frame_metrics)
+    monkeypatch.setattr(Reconstructor, "reconstruct_frame", reconstruct_frame)
     assert main(["reconstruct", str(config_file), "--resume", str(run)]) == 0
     assert_same_result(run, straight)
 

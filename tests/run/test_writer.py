@@ -1,16 +1,22 @@
-"""The background writer: order, bounded queue, errors raised in the loop's thread, and a run
-that writes the same files with it as without it."""
+"""The background writer: order, bounded queue, errors raised in the loop's thread; a run that
+writes the same files with it as without it, whose checkpoints hold their own frames' rows while
+the writer lags, and that fails in one line when finishing a frame fails."""
 
 from __future__ import annotations
 
 import json
 import threading
+import time
 
 import pytest
 
+import torchfluid.run.loop as loop
+import torchfluid.run.outputs as outputs
+from torchfluid.cli import main
 from torchfluid.config import load_config
+from torchfluid.errors import UserError
 from torchfluid.io.ply import read_ply
-from torchfluid.run import reconstruct
+from torchfluid.run import checkpoints, load_checkpoint, reconstruct
 from torchfluid.run.writer import BackgroundWriter
 
 
@@ -83,3 +89,42 @@ def test_a_run_writes_the_same_with_and_without_it(tiny_config, tmp_path):
         a = read_ply(runs[True] / "particles" / name)
         b = read_ply(runs[False] / "particles" / name)
         assert a.keys() == b.keys() and all((a[k] == b[k]).all() for k in a)
+
+
+@pytest.mark.slow
+def test_checkpoints_hold_their_frames_rows_while_the_writer_lags(tiny_config, tmp_path,
+                                                                  monkeypatch):
+    write = outputs.FrameOutputs.write
+
+    def slow_write(self, *args, **kwargs):
+        time.sleep(0.2)  # the loop simulates frames ahead of the writer
+        write(self, *args, **kwargs)
+
+    monkeypatch.setattr(outputs.FrameOutputs, "write", slow_write)
+    cfg = load_config(tiny_config, ["output.background=true", "output.checkpoint_every=1",
+                                    "output.keep_checkpoints=10"])
+    run = reconstruct(cfg, tmp_path / "run", progress=False)
+    payloads = [load_checkpoint(path) for path in checkpoints(run)]
+    assert [p["frames_done"] for p in payloads] == [1, 2, 3]  # one after every frame
+    for payload in payloads:
+        assert [r["frame"] for r in payload["rows"]] == list(range(payload["frames_done"]))
+
+
+@pytest.mark.slow
+def test_an_error_finishing_a_frame_fails_the_run_in_one_line(tiny_config, tmp_path,
+                                                              monkeypatch, capsys):
+    frame_metrics = loop.frame_metrics
+
+    def fail_on_frame_2(rec, result, *args):
+        if result.frame == 2:
+            raise UserError("cannot score frame 2")
+        return frame_metrics(rec, result, *args)
+
+    monkeypatch.setattr(loop, "frame_metrics", fail_on_frame_2)
+    run = tmp_path / "run"
+    assert main(["-q", "reconstruct", str(tiny_config), "--out", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and err.strip().splitlines()[-1].endswith("cannot score frame 2")
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert metrics["status"] == "failed" and "cannot score frame 2" in metrics["error"]
+    assert [r["frame"] for r in metrics["frames"]] == [0, 1]

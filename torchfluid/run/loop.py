@@ -55,6 +55,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from torch import Tensor
 from tqdm import tqdm
 
 from torchfluid.config import Config, dump_yaml, to_dict
@@ -62,7 +63,9 @@ from torchfluid.errors import UserError, VideoError, error_line
 from torchfluid.io.source import Chunk, Source, open_source
 from torchfluid.logging import RunLogger
 from torchfluid.memory import FRAMES_ADVICE, MemoryBudget, frames_bytes
+from torchfluid.mesh import MeshProcess
 from torchfluid.pipeline import (
+    FrameResult,
     HeightFields,
     InputPlan,
     ReconstructionState,
@@ -266,19 +269,23 @@ class ReconstructionRun:
         # the earlier attempts' events from that frame on.
         self.logger = RunLogger(run_dir, purge_step=progress.frames_done)
         self.outputs = FrameOutputs(cfg, run_dir, self.logger, source.info.fps, last_frame)
+        self.finish_clock = StageClock(rec.device)  # the writer thread's stages
         self.writer = BackgroundWriter(enabled=cfg.output.background)
+        # splashsurf holds the interpreter lock: on the writer's thread it would stop the loop
+        self.mesh_process = MeshProcess() if cfg.output.background else None
         self.material = material_match(
             rec, self.truth.initial_positions, progress.state.static_positions
         )
 
-    def frame(self, chunk: Chunk, fields: HeightFields, k: int) -> dict[str, Any]:
-        """Reconstruct video frame ``progress.frames_done`` (chunk row ``k``) and write it out.
+    def frame(self, chunk: Chunk, fields: HeightFields, k: int) -> None:
+        """Reconstruct video frame ``progress.frames_done`` (chunk row ``k``) and hand it on.
 
-        The frame's files and events, then its metrics.json and checkpoint, go to the run's
-        :class:`~torchfluid.run.writer.BackgroundWriter` in that order (a checkpoint never lands
-        before its frame's files and events) while the next frame is reconstructed; ``time/io``
-        is the time the loop waited to hand them over (a full queue, or ``output.background:
-        false``).
+        The loop's thread runs the frame's guided simulation only. What is derived from its
+        result (the surface mesh, the metrics row, the views) and what is written (files,
+        events, metrics.json, the checkpoint) are jobs of the run's
+        :class:`~torchfluid.run.writer.BackgroundWriter`, in that order, while the loop
+        simulates the next frame: a checkpoint never lands before its frame's files and row.
+        ``time/io`` is the time the loop waited to hand the frame before over (a full queue).
         """
         p, rec = self.progress, self.rec
         frame = chunk.frames[k]
@@ -287,12 +294,28 @@ class ReconstructionRun:
             state, result = rec.reconstruct_frame(p.state, frame, fields, k)
         for text in result.notes:
             log.warning(text)
-        index = result.frame
+        p.state = state
+        times = {"heightfield": fields.seconds_per_frame, "io": 0.0, **self.clock.take()}
+        with self.clock("io"):
+            self.writer.submit(self._finish_frame, chunk, fields, k, result, offset, static,
+                               times)
+            self.write_metrics("in_progress")
+            every = self.cfg.output.checkpoint_every
+            if every and p.frames_done % every == 0:
+                self.checkpoint()
+
+    def _finish_frame(
+        self, chunk: Chunk, fields: HeightFields, k: int, result: FrameResult, offset: float,
+        static: Tensor, times: dict[str, float],
+    ) -> None:
+        """A simulated frame's mesh, metrics row, views, files and events (a writer job)."""
+        p, rec, clock = self.progress, self.rec, self.finish_clock
+        frame, index = chunk.frames[k], result.frame
         mesh = None
         if self.cfg.output.meshes:
-            with self.clock("mesh"):
-                mesh = rec.surface_mesh(result.state)
-        with self.clock("metrics"):
+            with clock("mesh"):
+                mesh = rec.surface_mesh(result.state, self.mesh_process)
+        with clock("metrics"):
             truth_k = None if chunk.heights is None else chunk.heights[k]
             row = frame_metrics(
                 rec, result, offset, truth_k, fields.low[k], self.truth.particles(index), static,
@@ -300,7 +323,7 @@ class ReconstructionRun:
             )
         top, perspective = None, None
         if self.outputs.wants_top_view(index):
-            with self.clock("render"):
+            with clock("render"):
                 top = render_top_view(self.view, frame, result.state.positions, fields.high[k])
                 if self.outputs.wants_images(index):
                     surface = result.surface.view(rec.column_shape)[None]
@@ -311,51 +334,49 @@ class ReconstructionRun:
         row.update(image_metrics(top))
         row.update(light_metrics(fields.light, k, given_light(self.cfg),
                                  chunk.heights is not None))
-        row["seconds"] = fields.seconds_per_frame + self.clock.seconds["guided_sph"]
+        row["seconds"] = times["heightfield"] + times["guided_sph"]
         for text in quality_notes(row, p.rows):
             log.warning(text)
-        p.state = state
         p.rows.append(row)
-        with self.clock("io"):
-            self.writer.submit(self.outputs.write, frame, fields, k, result, top, perspective,
-                               mesh)
-        times = {"heightfield": fields.seconds_per_frame, **self.clock.take()}
-        summary = self.summary()
-        with self.clock("io"):
-            self.writer.submit(self.outputs.log_scalars, row, times, summary)
-            self.writer.submit(self.logger.flush)
-            self.write_metrics("in_progress", summary=summary)
-            every = self.cfg.output.checkpoint_every
-            if every and p.frames_done % every == 0:
-                self.checkpoint()
-        return row
+        self.outputs.write(frame, fields, k, result, top, perspective, mesh)
+        self.outputs.log_scalars(row, {**times, **clock.take()}, self.summary(offset))
+        self.logger.flush()
 
     def checkpoint(self, complete: bool = False) -> None:
-        """Queue the checkpoint of the progress now (its payload and RNG states taken now)."""
-        self.writer.submit(
-            save_checkpoint, self.run_dir, self.progress.payload(self.cfg, complete),
-            self.cfg.output.keep_checkpoints,
-        )
+        """Queue the checkpoint of the progress now (its state and RNG states taken now, its
+        rows when the writer reaches it: those of the frames done by then)."""
+        payload = self.progress.payload(self.cfg, complete)
+        self.writer.submit(self._save_checkpoint, payload)
 
-    def summary(self) -> dict[str, Any]:
+    def _save_checkpoint(self, payload: dict[str, Any]) -> None:
+        rows = self.progress.rows[: payload["frames_done"]]
+        save_checkpoint(self.run_dir, {**payload, "rows": rows}, self.cfg.output.keep_checkpoints)
+
+    def summary(self, target_offset: float | None = None) -> dict[str, Any]:
+        """The run's summary over the rows written so far."""
         p = self.progress
-        return summarize(
-            self.rec, self.plan, p.rows, p.state.target_offset, p.settle_seconds, p.threads
-        )
+        offset = p.state.target_offset if target_offset is None else target_offset
+        return summarize(self.rec, self.plan, p.rows, offset, p.settle_seconds, p.threads)
 
-    def write_metrics(
-        self, status: str, error: str | None = None, summary: dict[str, Any] | None = None
-    ) -> None:
+    def latest_row(self) -> dict[str, Any] | None:
+        """The metrics row of the last frame the writer has finished, or None."""
+        rows = self.progress.rows
+        return rows[-1] if rows else None
+
+    def write_metrics(self, status: str, error: str | None = None) -> None:
         """Queue a rewrite of metrics.json (atomic): the status (and for a failed run, why), the
-        summary so far (``summary``, or computed) and every frame's row, as they are now."""
+        summary and every frame's row as they are when the writer reaches it."""
+        self.writer.submit(self.write_metrics_now, status, error)
+
+    def write_metrics_now(self, status: str, error: str | None = None) -> None:
+        """Rewrite metrics.json in the calling thread (the writer's, or the loop's once the
+        writer is closed)."""
         data: dict[str, Any] = {"status": status}
         if error is not None:
             data["error"] = error
-        summary = self.summary() if summary is None else summary
         rows = list(self.progress.rows)
-        self.writer.submit(
-            write_json, self.run_dir / "metrics.json", {**data, "summary": summary, "frames": rows}
-        )
+        write_json(self.run_dir / "metrics.json",
+                   {**data, "summary": self.summary(), "frames": rows})
 
     def stop(self, status: str) -> None:
         """End early (resumable): checkpoint, metrics.json, render.mp4 of the frames so far."""
@@ -389,6 +410,8 @@ class ReconstructionRun:
                 raise
             log.warning("writing the run's last outputs failed too: %s", error_line(exc))
         finally:
+            if self.mesh_process is not None:
+                self.mesh_process.close()
             self.logger.close()
 
 
@@ -410,8 +433,10 @@ def _run_frames(run: ReconstructionRun, chunks, stop: StopRequest, stop_after, b
     """Reconstruct the frames not done yet; returns how the loop ended (the status)."""
     for chunk, fields in chunks:
         for k in range(run.progress.frames_done - chunk.start, len(chunk)):
-            row = run.frame(chunk, fields, k)
-            bar.set_postfix(s_per_frame=f"{row['seconds']:.2f}", err=error_text(row))
+            run.frame(chunk, fields, k)
+            row = run.latest_row()
+            if row is not None:
+                bar.set_postfix(s_per_frame=f"{row['seconds']:.2f}", err=error_text(row))
             bar.update(1)
             if stop.requested:
                 return "interrupted"
@@ -579,13 +604,12 @@ def _reconstruct(
                 run.stop(status)
     except BaseException as exc:
         status = "aborted" if isinstance(exc, KeyboardInterrupt) else "failed"
-        if run is not None and run.progress.rows:
+        if run is not None:
             directory.release_space()
-            run.write_metrics(status, error=error_line(exc))
-            run.close(raise_errors=False)
+            run.close(raise_errors=False)  # the writer finishes the frames it holds
+        if run is not None and run.progress.rows:
+            run.write_metrics_now(status, error=error_line(exc))
         elif not resume:
-            if run is not None:
-                run.close(raise_errors=False)
             directory.discard()  # nothing reconstructed: leave nothing behind
         raise
     finally:
