@@ -320,8 +320,10 @@ def test_two_runs_into_one_directory(tmp_path, capsys):
 @pytest.mark.slow
 def test_sigterm_stops_after_the_frame_like_ctrl_c(tmp_path):
     run = tmp_path / "run"
+    frames = 16  # the loop may be a few frames ahead of the writer (its queue's depth)
     proc = subprocess.Popen(
-        _cli("reconstruct", str(GENTLE), "--out", str(run), "--set", *TINY, "scene.frames=6"),
+        _cli("reconstruct", str(GENTLE), "--out", str(run), "--set", *TINY,
+             f"scene.frames={frames}"),
         env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
     )
     _wait_for(run / "particles" / "frame_00000.ply", proc)
@@ -330,11 +332,11 @@ def test_sigterm_stops_after_the_frame_like_ctrl_c(tmp_path):
     assert proc.returncode == 128 + signal.SIGTERM, err.decode()
     assert "continue with --resume" in err.decode().strip().splitlines()[-1]
     metrics = json.loads((run / "metrics.json").read_text())
-    assert metrics["status"] == "interrupted" and 1 <= len(metrics["frames"]) < 6
+    assert metrics["status"] == "interrupted" and 1 <= len(metrics["frames"]) < frames
     assert (run / "render.mp4").exists()
     done = load_checkpoint(checkpoints(run)[-1])["frames_done"]
     assert done == len(metrics["frames"])
-    assert main(["reconstruct", str(GENTLE), "--set", *TINY, "scene.frames=6",
+    assert main(["reconstruct", str(GENTLE), "--set", *TINY, f"scene.frames={frames}",
                  "--resume", str(run)]) == 0
     assert json.loads((run / "metrics.json").read_text())["status"] == "complete"
 

@@ -1,13 +1,13 @@
-"""Writing off the frame loop: a run's files and events written in order on one thread.
+"""Work off the frame loop: a run's frames finished and written in order on one thread.
 
-A frame's PLY files, images, TensorBoard events, metrics.json and checkpoint go to
-:class:`BackgroundWriter` in the order the loop would have written them, and the loop goes on
-with the next frame meanwhile. One thread keeps that order, so a checkpoint is never on disk
-before its frames' files; every file is written under a temporary name and renamed, so a killed
-run leaves whole files only. The queue holds at most ``depth`` jobs: a slow disk holds the loop
-back instead of piling frames up in memory. A job's error is raised in the loop's thread, at
-the next :meth:`~BackgroundWriter.submit`, :meth:`~BackgroundWriter.flush` or
-:meth:`~BackgroundWriter.close`.
+A frame's finishing (its mesh, metrics, views, PLY files, images and TensorBoard events), its
+metrics.json and its checkpoint go to :class:`BackgroundWriter` in the order the loop would have
+done them, and the loop goes on with the next frame meanwhile. One thread keeps that order, so a
+checkpoint is never on disk before its frames' files; every file is written under a temporary
+name and renamed, so a killed run leaves whole files only. The queue holds at most ``depth``
+jobs: a slow writer holds the loop back instead of piling frames up in memory. A job's error is
+raised in the loop's thread, at the next :meth:`~BackgroundWriter.submit`,
+:meth:`~BackgroundWriter.flush` or :meth:`~BackgroundWriter.close`.
 """
 
 from __future__ import annotations
@@ -17,7 +17,8 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
-#: Jobs that may wait for the writer (about two frames' outputs).
+#: Jobs that may wait for the writer: about three frames (a frame's finishing, its metrics.json
+#: and, when due, its checkpoint), so the frame loop runs at most that far ahead of it.
 QUEUE_DEPTH = 8
 
 
