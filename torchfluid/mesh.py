@@ -51,6 +51,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from torchfluid import splashsurf
 from torchfluid.splashsurf import splashsurf_mesh
 
 #: The lattice :func:`flat_iso_level` calibrates on: cells per side and layers (in kernel radii,
@@ -168,13 +169,15 @@ def reconstruct_mesh(
 
 
 class MeshProcess:
-    """splashsurf in a child process (``python -m torchfluid.splashsurf``), for meshes made on a
-    thread beside other Python work: pysplashsurf holds the interpreter lock while it runs, the
-    child holds its own. The meshes are those of the same call in this process, bit for bit.
+    """splashsurf in a child process (:mod:`torchfluid.splashsurf` run as a script), for meshes
+    made on a thread beside other Python work: pysplashsurf holds the interpreter lock while it
+    runs, the child holds its own. The meshes are those of the same call in this process, bit
+    for bit.
 
     The child starts at the first mesh and runs in a session of its own (a Ctrl-C meant for the
     run does not stop it before the run's last frames are meshed); it ends at :meth:`close` or
-    when this process dies (its input closes). Use one from one thread at a time.
+    when this process dies (its input closes). A child that ended is started again at the next
+    mesh. Use one from one thread at a time.
 
     >>> s = 0.05
     >>> g = (torch.arange(6.0) + 0.5) * s
@@ -192,8 +195,10 @@ class MeshProcess:
     def mesh(self, points: np.ndarray, arguments: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
         """:func:`~torchfluid.splashsurf.splashsurf_mesh` of ``points`` in the child."""
         if self._child is None:
+            # -P: the script's folder (this package, whose logging.py is no stdlib) stays off
+            # the child's sys.path
             self._child = subprocess.Popen(
-                [sys.executable, "-m", "torchfluid.splashsurf"], stdin=subprocess.PIPE,
+                [sys.executable, "-P", splashsurf.__file__], stdin=subprocess.PIPE,
                 stdout=subprocess.PIPE, start_new_session=True,
             )
         child = self._child
@@ -202,18 +207,19 @@ class MeshProcess:
             pickle.dump((points, arguments), child.stdin, protocol=pickle.HIGHEST_PROTOCOL)
             child.stdin.flush()
             reply = pickle.load(child.stdout)
-        except (BrokenPipeError, EOFError) as exc:
+        except (OSError, EOFError, pickle.UnpicklingError) as exc:
             self.close()
             raise RuntimeError(
-                f"the mesh process (python -m torchfluid.splashsurf) ended with exit code "
+                f"the mesh process ({splashsurf.__file__}) ended with exit code "
                 f"{child.returncode} before answering"
             ) from exc
         if reply[0] == "error":
             raise RuntimeError(f"splashsurf failed: {reply[1]}")
         return reply[1], reply[2]
 
-    def close(self) -> None:
-        """End the child (further calls start a new one)."""
+    def close(self, timeout: float = 30.0) -> None:
+        """End the child: its input closes, and after ``timeout`` seconds it is killed (further
+        calls start a new one)."""
         child, self._child = self._child, None
         if child is not None:
             assert child.stdin is not None and child.stdout is not None
@@ -221,7 +227,11 @@ class MeshProcess:
                 child.stdin.close()
             except BrokenPipeError:
                 pass
-            child.wait()
+            try:
+                child.wait(timeout)
+            except subprocess.TimeoutExpired:
+                child.kill()
+                child.wait()
             child.stdout.close()
 
     def __enter__(self) -> MeshProcess:

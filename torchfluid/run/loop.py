@@ -273,6 +273,8 @@ class ReconstructionRun:
         self.writer = BackgroundWriter(enabled=cfg.output.background)
         # splashsurf holds the interpreter lock: on the writer's thread it would stop the loop
         self.mesh_process = MeshProcess() if cfg.output.background else None
+        if cfg.output.meshes:
+            rec.mesh_settings()  # the iso level's calibration meshes here, before the writer
         self.material = material_match(
             rec, self.truth.initial_positions, progress.state.static_positions
         )
@@ -349,7 +351,9 @@ class ReconstructionRun:
         self.writer.submit(self._save_checkpoint, payload)
 
     def _save_checkpoint(self, payload: dict[str, Any]) -> None:
-        rows = self.progress.rows[: payload["frames_done"]]
+        rows, done = list(self.progress.rows), payload["frames_done"]
+        if len(rows) != done:  # the jobs run in order: this would be a bug, not a user error
+            raise RuntimeError(f"a checkpoint of {done} frames found {len(rows)} rows")
         save_checkpoint(self.run_dir, {**payload, "rows": rows}, self.cfg.output.keep_checkpoints)
 
     def summary(self, target_offset: float | None = None) -> dict[str, Any]:
@@ -400,11 +404,12 @@ class ReconstructionRun:
         self.outputs.video.remove()
         return summary
 
-    def close(self, raise_errors: bool = True) -> None:
-        """Finish what the writer holds, then close the logger; ``raise_errors=False`` (a run
-        already failing) logs a writer's error instead of raising it over the first one."""
+    def close(self, raise_errors: bool = True, discard: bool = False) -> None:
+        """Finish what the writer holds (``discard``: only its job running now), then close the
+        logger; ``raise_errors=False`` (a run already failing) logs a writer's error instead of
+        raising it over the first one."""
         try:
-            self.writer.close()
+            self.writer.close(discard)
         except Exception as exc:  # noqa: BLE001 - only when told not to raise
             if raise_errors:
                 raise
@@ -606,7 +611,8 @@ def _reconstruct(
         status = "aborted" if isinstance(exc, KeyboardInterrupt) else "failed"
         if run is not None:
             directory.release_space()
-            run.close(raise_errors=False)  # the writer finishes the frames it holds
+            # the writer finishes the frames it holds; an abort keeps only what is written
+            run.close(raise_errors=False, discard=status == "aborted")
         if run is not None and run.progress.rows:
             run.write_metrics_now(status, error=error_line(exc))
         elif not resume:

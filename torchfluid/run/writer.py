@@ -7,7 +7,8 @@ checkpoint is never on disk before its frames' files; every file is written unde
 name and renamed, so a killed run leaves whole files only. The queue holds at most ``depth``
 jobs: a slow writer holds the loop back instead of piling frames up in memory. A job's error is
 raised in the loop's thread, at the next :meth:`~BackgroundWriter.submit`,
-:meth:`~BackgroundWriter.flush` or :meth:`~BackgroundWriter.close`.
+:meth:`~BackgroundWriter.flush` or :meth:`~BackgroundWriter.close`, and every job after the
+failed one is skipped.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
-#: Jobs that may wait for the writer: about three frames (a frame's finishing, its metrics.json
+#: Jobs that may wait for the writer: three to four frames (a frame's finishing, its metrics.json
 #: and, when due, its checkpoint), so the frame loop runs at most that far ahead of it.
 QUEUE_DEPTH = 8
 
@@ -42,6 +43,8 @@ class BackgroundWriter:
         self.enabled = enabled
         self._jobs: queue.Queue[tuple[Callable[..., Any], tuple, dict] | None] = queue.Queue(depth)
         self._error: BaseException | None = None
+        # set at a job's failure or by close(discard=True): every later job is skipped
+        self._stopped = False
         self._thread: threading.Thread | None = None
         if enabled:
             self._thread = threading.Thread(target=self._work, name="torchfluid-writer",
@@ -55,10 +58,10 @@ class BackgroundWriter:
                 if job is None:
                     return
                 fn, args, kwargs = job
-                if self._error is None:  # after a failure the rest would write a broken run
+                if not self._stopped:  # after a failure the rest would write a broken run
                     fn(*args, **kwargs)
             except BaseException as exc:  # noqa: BLE001 - handed to the loop's thread
-                self._error = exc
+                self._error, self._stopped = exc, True
             finally:
                 self._jobs.task_done()
 
@@ -82,9 +85,12 @@ class BackgroundWriter:
             self._jobs.join()
         self._raise()
 
-    def close(self) -> None:
-        """Run what is queued, stop the thread, and raise the first error of a job."""
+    def close(self, discard: bool = False) -> None:
+        """Run what is queued (``discard``: only the job running now), stop the thread, and
+        raise the first error of a job."""
         if self._thread is not None:
+            if discard:
+                self._stopped = True
             self._jobs.put(None)
             self._thread.join()
             self._thread = None
