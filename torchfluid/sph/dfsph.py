@@ -77,6 +77,8 @@ from torchfluid.sph.solver import (
     WCSPHSolver,
     acceleration_pass,
     columns,
+    gather_fields,
+    pair_displacements,
 )
 from torchfluid.sph.state import FluidState, lattice_block
 
@@ -446,14 +448,10 @@ class DFSPHSolver(WCSPHSolver):
 
     def _pair_geometry(self, cache: StepCache) -> list[Tensor]:
         """``[dx_0, .., dx_{d-1}, F]`` (each (N, M)) of every entry of ``cache.matrix``."""
-        nbrs = cache.matrix
-        n, m = nbrs.shape
-        src = cache.source_positions.index_select(0, nbrs.reshape(-1)).view(n, m, self.dim)
-        dx = cache.positions[:, None, :] - src
-        if self._use_period:
-            dx = dx - self._period * torch.round(dx * self._inv_period)
-        r = torch.linalg.vector_norm(dx, dim=-1)
-        return [*dx.unbind(-1), cubic_spline_grad_factor(r, self.h, self.dim)]
+        g = gather_fields(cache.source_positions, cache.matrix, self.compile)
+        dx, r2 = pair_displacements(cache.position_columns, g, self._period, self._inv_period,
+                                    self._use_period, self.dim)
+        return [*dx, cubic_spline_grad_factor(torch.sqrt(r2), self.h, self.dim)]
 
     def _nonpressure(
         self,
@@ -465,15 +463,13 @@ class DFSPHSolver(WCSPHSolver):
         """Artificial viscosity (WCSPH's), gravity and the external acceleration of ``state``."""
         v, cfg = state.velocities, self.config
         zeros = torch.zeros_like(rho)
-        fluid = torch.cat([v, rho[:, None], zeros[:, None]], dim=1)
-        boundary = torch.cat([self._sources["v_rho"], self._wall_zeros[:, None]], dim=1)
-        v_t = cache.velocity_columns if cache.velocities is v else None
+        v_t = cache.velocity_columns if cache.velocities is v else columns(v)
         fn = maybe_compile(acceleration_pass, self.compile)
         accel = fn(
-            columns(v) if v_t is None else v_t,
+            v_t,
             rho,
             zeros,
-            torch.cat([fluid, boundary]),
+            self._source_table(v, v_t, [rho, zeros], [self._wall_zeros]),
             cache.matrix,
             cache.masses,
             cache.alphas,
@@ -490,6 +486,7 @@ class DFSPHSolver(WCSPHSolver):
             self._period,
             self._inv_period,
             self._use_period,
+            self.compile,
         )
         accel = accel + self.gravity
         if external is not None:

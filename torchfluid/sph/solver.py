@@ -160,8 +160,10 @@ class StepCache:
             ``sph.viscosity`` for fluid sources, ``sph.boundary_viscosity`` for the others; None
             for compiled passes (they take it from the index).
         position_columns: (d, N) ``positions`` by axis (:func:`columns`).
-        source_positions: (N + Nb + 1, d) the sources of the pair passes: fluid, boundary, then
-            the ghost row that padding entries point to.
+        source_positions: the positions of the pair passes' sources (fluid, boundary, then the
+            ghost that padding entries point to) in the layout the passes gather
+            (:func:`gather_fields`): (d, N + Nb + 1) by axis for eager passes,
+            (N + Nb + 1, d) by source for compiled ones.
         densities: (N,) summation densities at ``positions``, kg/m^3.
         counts: (N,) number of sources (fluid and boundary, itself included) within h.
         geometry: the pair geometry ``(dx_0, .., dx_{d-1}, F[, r^2])`` of every entry of
@@ -253,19 +255,28 @@ def sound_speed(cfg: SPHConfig, fluid_height: float) -> float:
     return 10.0 * v_max
 
 
-def _gather(table: Tensor, nbrs: Tensor) -> list[Tensor]:
-    """Columns of a per-source table (S, K) at the neighbor matrix (N, M): K tensors (N, M).
+def gather_fields(table: Tensor, nbrs: Tensor, by_source: bool = False) -> list[Tensor]:
+    """The K fields of a per-source table at the neighbor matrix (N, M): K tensors (N, M),
+    gathered in one call.
 
-    The table is row-per-source (all K fields of a source in one cache line) and gathered once.
+    The table is (K, S), one row per field, and the fields come out contiguous, which the
+    operations that read them run faster on (eager passes). With ``by_source`` it is (S, K),
+    one row per source, and the fields are strided views: a fused kernel loads all K fields of a
+    source from one cache line (compiled passes; docs/BENCHMARKS.md, "The pair passes'
+    gathers").
     """
-    rows = table.index_select(0, nbrs.reshape(-1)).view(nbrs.shape[0], nbrs.shape[1], -1)
-    return list(rows.unbind(-1))
+    flat = nbrs.reshape(-1)
+    if by_source:
+        return list(table.index_select(0, flat).view(*nbrs.shape, table.shape[1]).unbind(-1))
+    return list(table.index_select(1, flat).view(table.shape[0], *nbrs.shape).unbind(0))
 
 
-def _displacements(
-    x_t: Tensor, g: Tensor, period: Tensor, inv_period: Tensor, use_period: bool, dim: int
+def pair_displacements(
+    x_t: Tensor, g: list[Tensor], period: Tensor, inv_period: Tensor, use_period: bool, dim: int
 ) -> tuple[list[Tensor], Tensor]:
-    """Per-axis displacements ``x_i - x_j`` (each (N, M)) and their squared norm."""
+    """Per-axis displacements ``x_i - x_j`` (each (N, M)) and their squared norm, from the
+    query positions ``x_t`` (d, N) and the sources' positions at the entries ``g``
+    (:func:`gather_fields`); minimum image on the periodic axes with ``use_period``."""
     parts = []
     for k in range(dim):
         dk = x_t[k].unsqueeze(1) - g[k]
@@ -295,12 +306,14 @@ def density_pass(
     dim: int,
     keep_geometry: bool = True,
     keep_distance: bool = True,
+    by_source: bool = False,
 ) -> tuple[Tensor, Tensor, list[Tensor]]:
     """Summation density (N,), the number of sources within ``h`` (N,) and the pair geometry.
 
     Args:
         x_t: (d, N) query positions, one row per axis.
-        src_x: (S, d) source positions; the last source is a ghost that padding entries of
+        src_x: (d, S) source positions by axis, or (S, d) with ``by_source``
+            (:func:`gather_fields`); the last source is a ghost that padding entries of
             ``nbrs`` point to.
         nbrs: (N, M) source indices.
         masses: (N, M) mass of the source of every entry (0 for padding); the masses are static,
@@ -316,8 +329,8 @@ def density_pass(
         passes recompute ``r^2`` from the displacements they load anyway for less than storing
         it costs).
     """
-    g = _gather(src_x, nbrs)
-    dx, r2 = _displacements(x_t, g, period, inv_period, use_period, dim)
+    g = gather_fields(src_x, nbrs, by_source)
+    dx, r2 = pair_displacements(x_t, g, period, inv_period, use_period, dim)
     w, grad_factor = cubic_spline_and_grad_factor(torch.sqrt(r2), h, dim)
     mw = masses * w
     geometry = [*dx, grad_factor, *([r2] if keep_distance else [])] if keep_geometry else []
@@ -345,16 +358,18 @@ def acceleration_pass(
     period: Tensor,
     inv_period: Tensor,
     use_period: bool,
+    by_source: bool = False,
 ) -> Tensor:
     """Pressure + artificial-viscosity acceleration (N, d) from a dense list.
 
-    ``src_table`` (S, d + 2) columns: velocities (d), density, ``p / rho^2``; ``masses`` and
+    ``src_table`` holds velocities (d), density and ``p / rho^2`` of every source, (d + 2, S)
+    by field or (S, d + 2) with ``by_source``, as ``src_x`` (:func:`gather_fields`); ``masses`` and
     ``alphas`` (N, M) the source mass (0 for the ghost source of padding entries) and the
     viscosity alpha of every entry (per list: :class:`StepCache`). ``alphas=None`` takes
     ``alpha_boundary`` for sources ``j >= n_fluid`` and ``alpha_fluid`` for the others from the
     index (compiled passes: cheaper than loading a matrix).
     ``geometry`` is the pair geometry of :func:`density_pass` at the same positions, or ``[]``:
-    then it is computed here from ``x_t`` (d, N) and the source positions ``src_x`` (S, d).
+    then it is computed here from ``x_t`` (d, N) and the source positions ``src_x``.
     Sources ``j >= n_fluid`` are boundary particles (and the ghost); with pressure mirroring
     (``mirror_boundary = 1``) the pressure term of a pair with one is
     ``2 p_i / rho_i^2 + p_j / rho_j^2``, else every pair's is ``p_i / rho_i^2 + p_j / rho_j^2``.
@@ -363,10 +378,10 @@ def acceleration_pass(
     ``-2 alpha c h' min(v_ij . x_ij, 0) / ((r^2 + 0.01 h'^2) (rho_i + rho_j))``, without a
     select, and enters the pressure term in one fused multiply-divide.
     """
-    g = _gather(src_table, nbrs)
+    g = gather_fields(src_table, nbrs, by_source)
     if not geometry:
-        gx = _gather(src_x, nbrs)
-        dx, r2 = _displacements(x_t, gx, period, inv_period, use_period, dim)
+        gx = gather_fields(src_x, nbrs, by_source)
+        dx, r2 = pair_displacements(x_t, gx, period, inv_period, use_period, dim)
         geometry = [*dx, cubic_spline_and_grad_factor(torch.sqrt(r2), h, dim)[1], r2]
     dx, grad_factor = geometry[:dim], geometry[dim]
     r2 = geometry[dim + 1] if len(geometry) > dim + 1 else _dot(dx, dx)
@@ -885,11 +900,25 @@ class WCSPHSolver:
         x_t = torch.cat([self.boundary_positions.t(), ghost_x], dim=1)
         mass = torch.cat([self.boundary_masses, torch.zeros(1, device=dev, dtype=dt)])
         ones = torch.ones(nb + 1, device=dev, dtype=dt)
-        return {
-            "x": x_t.t().contiguous(),
-            "v_rho": torch.cat([torch.zeros_like(x_t), self.rest_density * ones[None]]).t(),
-            "mass": mass,
-        }
+        v_rho = torch.cat([torch.zeros_like(x_t), self.rest_density * ones[None]])
+        if self.compile:  # the layout the passes gather (gather_fields)
+            x_t, v_rho = x_t.t(), v_rho.t()
+        return {"x": x_t.contiguous(), "v_rho": v_rho.contiguous(), "mass": mass}
+
+    def _source_table(
+        self, v: Tensor, v_t: Tensor, fluid: list[Tensor], boundary: list[Tensor]
+    ) -> Tensor:
+        """The force pass's per-source table in the layout the passes gather
+        (:func:`gather_fields`): the fluid's velocities ``v`` (N, d) (or their columns ``v_t``)
+        and fields ``fluid`` (each (N,)), then the boundary's (and the ghost's) velocities and
+        density and fields ``boundary`` (each (Nb + 1,))."""
+        if self.compile:
+            rows = torch.cat([v, *(f[:, None] for f in fluid)], dim=1)
+            walls = torch.cat([self._sources["v_rho"], *(f[:, None] for f in boundary)], dim=1)
+            return torch.cat([rows, walls])
+        fields = torch.cat([v_t, *(f[None] for f in fluid)])
+        walls = torch.cat([self._sources["v_rho"], *(f[None] for f in boundary)])
+        return torch.cat([fields, walls], dim=1)
 
     def _entries(self, nl: NeighborList) -> tuple[Tensor, Tensor, Tensor | None]:
         """``nl``'s neighbor matrix cut to its widest row, contiguous (N, M), the source mass of
@@ -909,7 +938,8 @@ class WCSPHSolver:
                 torch.cat([full((n,), cfg.viscosity), full((nb,), cfg.boundary_viscosity)])
             )
         nbrs = nl.neighbors[:, : max(1, nl.max_count)].contiguous()
-        entries = [e.contiguous() for e in _gather(torch.stack(columns, dim=1), nbrs)]
+        entries = [e.contiguous() for e in gather_fields(torch.stack(columns, dim=1), nbrs,
+                                                         by_source=True)]
         return nbrs, entries[0], entries[1] if len(entries) > 1 else None
 
     def _cache_at(
@@ -940,7 +970,10 @@ class WCSPHSolver:
         else:
             (nbrs, masses, alphas), pairs = self._entries(nl), None
         x_t = columns(x) if x_t is None else x_t
-        x_all = torch.cat([x, self._sources["x"]])
+        if self.compile:
+            x_all = torch.cat([x, self._sources["x"]])
+        else:
+            x_all = torch.cat([x_t, self._sources["x"]], dim=1)
         keep = nbrs.numel() <= _KEEP_GEOMETRY_ENTRIES
         fn = maybe_compile(density_pass, self.compile)
         rho, count, geometry = fn(
@@ -955,6 +988,7 @@ class WCSPHSolver:
             self.dim,
             keep,
             not self.compile,
+            self.compile,
         )
         if velocity is None and base is not None:
             velocity = (base.velocities, base.velocity_columns, base.max_speed)
@@ -1012,16 +1046,14 @@ class WCSPHSolver:
         n = state.n
         cfg = self.config
         p_over_rho2 = self.pressures(rho) / (rho * rho)
-        fluid = torch.cat([v, rho[:, None], p_over_rho2[:, None]], dim=1)
         p_b, cache = self._boundary_p_over_rho2(x, rho, cache)
-        boundary = torch.cat([self._sources["v_rho"], p_b[:, None]], dim=1)
-        v_t = cache.velocity_columns if cache.velocities is v else None
+        v_t = cache.velocity_columns if cache.velocities is v else columns(v)
         fn = maybe_compile(acceleration_pass, self.compile)
         accel = fn(
-            columns(v) if v_t is None else v_t,
+            v_t,
             rho,
             p_over_rho2,
-            torch.cat([fluid, boundary]),
+            self._source_table(v, v_t, [rho, p_over_rho2], [p_b]),
             cache.matrix,
             cache.masses,
             cache.alphas,
@@ -1038,6 +1070,7 @@ class WCSPHSolver:
             self._period,
             self._inv_period,
             self._use_period,
+            self.compile,
         )
         accel = accel + self.gravity
         if external is not None:
