@@ -61,7 +61,7 @@ def test_the_mesh_is_the_same_every_time():
 
 
 def test_a_mesh_process_makes_the_same_meshes_and_reports_what_failed():
-    """The run's child process (python -m torchfluid.splashsurf) meshes bit for bit as this one,
+    """The run's child process (torchfluid/splashsurf.py) meshes bit for bit as this one,
     hands an error back as one line, and goes on meshing after it."""
     gen = torch.Generator().manual_seed(1)
     fluid = lattice(10, 10, 4) + 0.1 * S * torch.rand(400, 3, generator=gen, dtype=torch.float64)
