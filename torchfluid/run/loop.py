@@ -272,7 +272,7 @@ class ReconstructionRun:
         self.finish_clock = StageClock(rec.device)  # the writer thread's stages
         self.writer = BackgroundWriter(enabled=cfg.output.background)
         # splashsurf holds the interpreter lock: on the writer's thread it would stop the loop
-        self.mesh_process = MeshProcess() if cfg.output.background else None
+        self.mesh_process = MeshProcess() if cfg.output.background and cfg.output.meshes else None
         if cfg.output.meshes:
             rec.mesh_settings()  # the iso level's calibration meshes here, before the writer
         self.material = material_match(
@@ -341,7 +341,7 @@ class ReconstructionRun:
             log.warning(text)
         p.rows.append(row)
         self.outputs.write(frame, fields, k, result, top, perspective, mesh)
-        self.outputs.log_scalars(row, {**times, **clock.take()}, self.summary(offset))
+        self.outputs.log_scalars(row, {**times, **clock.take()}, self.summary())
         self.logger.flush()
 
     def checkpoint(self, complete: bool = False) -> None:
@@ -356,11 +356,12 @@ class ReconstructionRun:
             raise RuntimeError(f"a checkpoint of {done} frames found {len(rows)} rows")
         save_checkpoint(self.run_dir, {**payload, "rows": rows}, self.cfg.output.keep_checkpoints)
 
-    def summary(self, target_offset: float | None = None) -> dict[str, Any]:
+    def summary(self) -> dict[str, Any]:
         """The run's summary over the rows written so far."""
         p = self.progress
-        offset = p.state.target_offset if target_offset is None else target_offset
-        return summarize(self.rec, self.plan, p.rows, offset, p.settle_seconds, p.threads)
+        return summarize(
+            self.rec, self.plan, p.rows, p.state.target_offset, p.settle_seconds, p.threads
+        )
 
     def latest_row(self) -> dict[str, Any] | None:
         """The metrics row of the last frame the writer has finished, or None."""

@@ -469,7 +469,7 @@ class DFSPHSolver(WCSPHSolver):
             v_t,
             rho,
             zeros,
-            self._source_table(v, v_t, [rho, zeros], [self._wall_zeros]),
+            self._source_table(v, v_t, [rho, zeros], "v_rho", [self._wall_zeros]),
             cache.matrix,
             cache.masses,
             cache.alphas,

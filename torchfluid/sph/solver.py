@@ -906,19 +906,23 @@ class WCSPHSolver:
         return {"x": x_t.contiguous(), "v_rho": v_rho.contiguous(), "mass": mass}
 
     def _source_table(
-        self, v: Tensor, v_t: Tensor, fluid: list[Tensor], boundary: list[Tensor]
+        self, x: Tensor, x_t: Tensor, fluid: list[Tensor], static: str, boundary: list[Tensor]
     ) -> Tensor:
-        """The force pass's per-source table in the layout the passes gather
-        (:func:`gather_fields`): the fluid's velocities ``v`` (N, d) (or their columns ``v_t``)
-        and fields ``fluid`` (each (N,)), then the boundary's (and the ghost's) velocities and
-        density and fields ``boundary`` (each (Nb + 1,))."""
-        if self.compile:
-            rows = torch.cat([v, *(f[:, None] for f in fluid)], dim=1)
-            walls = torch.cat([self._sources["v_rho"], *(f[:, None] for f in boundary)], dim=1)
-            return torch.cat([rows, walls])
-        fields = torch.cat([v_t, *(f[None] for f in fluid)])
-        walls = torch.cat([self._sources["v_rho"], *(f[None] for f in boundary)])
-        return torch.cat([fields, walls], dim=1)
+        """A pair pass's per-source table in the layout the passes gather
+        (:func:`gather_fields`): a per-axis quantity of the fluid (``x`` (N, d), or its columns
+        ``x_t``) and its fields ``fluid`` (each (N,)), then the boundary's and the ghost's
+        static rows ``_sources[static]`` and their fields ``boundary`` (each (Nb + 1,))."""
+        if self.compile:  # one row per source
+            parts = ([x, *(f[:, None] for f in fluid)],
+                     [self._sources[static], *(f[:, None] for f in boundary)])
+            fields_axis, sources_axis = 1, 0
+        else:  # one row per field
+            parts = ([x_t, *(f[None] for f in fluid)],
+                     [self._sources[static], *(f[None] for f in boundary)])
+            fields_axis, sources_axis = 0, 1
+        fluid_part, static_part = (p[0] if len(p) == 1 else torch.cat(p, fields_axis)
+                                   for p in parts)
+        return torch.cat([fluid_part, static_part], sources_axis)
 
     def _entries(self, nl: NeighborList) -> tuple[Tensor, Tensor, Tensor | None]:
         """``nl``'s neighbor matrix cut to its widest row, contiguous (N, M), the source mass of
@@ -970,10 +974,7 @@ class WCSPHSolver:
         else:
             (nbrs, masses, alphas), pairs = self._entries(nl), None
         x_t = columns(x) if x_t is None else x_t
-        if self.compile:
-            x_all = torch.cat([x, self._sources["x"]])
-        else:
-            x_all = torch.cat([x_t, self._sources["x"]], dim=1)
+        x_all = self._source_table(x, x_t, [], "x", [])
         keep = nbrs.numel() <= _KEEP_GEOMETRY_ENTRIES
         fn = maybe_compile(density_pass, self.compile)
         rho, count, geometry = fn(
@@ -1053,7 +1054,7 @@ class WCSPHSolver:
             v_t,
             rho,
             p_over_rho2,
-            self._source_table(v, v_t, [rho, p_over_rho2], [p_b]),
+            self._source_table(v, v_t, [rho, p_over_rho2], "v_rho", [p_b]),
             cache.matrix,
             cache.masses,
             cache.alphas,
