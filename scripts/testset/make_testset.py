@@ -3,18 +3,20 @@
 Mitsuba 3, each with its ground-truth heights.
 
 Neither the wave fields nor the images come from torchfluid: the seas are sums of deep-water
-components drawn from JONSWAP-like spectra with cos^2s directional spreading (with the
-second-order Stokes correction that sharpens crests), defined here; each frame is a triangle mesh
-of the surface (two vertices per pixel side) rendered by Mitsuba's ``scalar_rgb`` variant on the
-CPU: an orthographic camera looking down, a diffuse surface and a directional sun, 16 samples per
-pixel (the sun sampled alone: only the pixel footprint is sampled); then the light of a uniform sky
-(``ambient``: what an unoccluded diffuse surface reflects of it, added exactly rather than sampled),
-the camera's tone curve and 8-bit quantization.
+components drawn from JONSWAP-like spectra with cos^2s directional spreading, to second order
+(the bound waves of every pair of components, which sharpen the crests: :func:`surface`), defined
+here; each frame is a triangle mesh of the surface (two vertices per pixel side) rendered by
+Mitsuba's ``scalar_rgb`` variant on the CPU: an orthographic camera looking down, a diffuse
+surface and a directional sun, 16 samples per pixel (the sun sampled alone: only the pixel
+footprint is sampled); then the light of a uniform sky (``ambient``: what an unoccluded diffuse
+surface reflects of it, added exactly rather than sampled), the camera's tone curve and 8-bit
+quantization.
 
 Run it with a Python that has Mitsuba (the toolkit does not depend on it)::
 
-    python -m venv mitsuba-env && mitsuba-env/bin/pip install mitsuba numpy
+    python -m venv mitsuba-env && mitsuba-env/bin/pip install mitsuba numpy opencv-python-headless
     mitsuba-env/bin/python scripts/testset/make_testset.py OUT [--frames 20] [--only NAME ...]
+        [--second-order interactions|components]
 
 OUT/<video>/frames/00000.png ... are the frames, OUT/<video>/ground_truth.npz the heights
 (T, 1, H, W) metres at the pixel centres (pixel (i, j) at x = (j + 1/2) p, y = (i + 1/2) p), and
@@ -97,17 +99,39 @@ def components(sea: Sea, rng: np.random.Generator, count: int = 48):
             np.sqrt(G * k))
 
 
-def surface(video: Video, x: np.ndarray, y: np.ndarray, t: float) -> np.ndarray:
-    """Heights (m) of the video's seas at points (x, y) and time t, with each component's
-    second-order Stokes term; the mean over the pixel grid is removed by the caller."""
-    z = np.zeros_like(x)
+def surface(video: Video, x: np.ndarray, y: np.ndarray, t: float,
+            second_order: str = "interactions") -> np.ndarray:
+    """Heights (m) of the video's seas at points (x, y) and time t, to second order; the mean over
+    the pixel grid is removed by the caller.
+
+    ``interactions``: every pair of components (i, j) adds its bound waves,
+    ``a_i a_j / 4 [(k_i + k_j) cos(psi_i + psi_j) - |k_i - k_j| cos(psi_i - psi_j)]``, the
+    deep-water kernels of Longuet-Higgins & Stewart (1960) for collinear waves (exact for a
+    unidirectional sea; for components far apart in direction they overstate the interaction).
+    The sum terms give a sea the skewness of real ones, about ``3 k_p sigma`` (crests sharper than
+    troughs). ``components``: each component's own Stokes term only,
+    ``1/2 k a^2 cos(2 psi)``; with tens of components that skewness is about ``k_p sigma / 32``,
+    far below the sampling noise of one patch (the test set as first made).
+    """
     rng = np.random.default_rng(video.seed)
-    for sea in video.seas:
-        for kx, ky, a, phase, omega in zip(*components(sea, rng), strict=True):
+    parts = [np.stack(components(sea, rng)) for sea in video.seas]
+    if second_order == "components":
+        z = np.zeros_like(x)
+        for kx, ky, a, phase, omega in np.concatenate(parts, axis=1).T:
             theta = kx * x + ky * y - omega * t + phase
             k = math.hypot(kx, ky)
             z += a * np.cos(theta) + 0.5 * k * a * a * np.cos(2 * theta)
-    return z
+        return z
+    if second_order != "interactions":
+        raise ValueError(f"second_order must be interactions or components, got {second_order!r}")
+    kx, ky, a, phase, omega = np.concatenate(parts, axis=1)
+    k = np.hypot(kx, ky)
+    psi = np.outer(kx, x.ravel()) + np.outer(ky, y.ravel()) + (phase - omega * t)[:, None]
+    e = np.exp(1j * psi)  # (components, points)
+    plus = np.outer(a, a) * (k[:, None] + k[None, :]) / 4
+    minus = -np.outer(a, a) * np.abs(k[:, None] - k[None, :]) / 4
+    z = a @ e.real + (e * (plus @ e)).real.sum(0) + (e * (minus @ e.conj())).real.sum(0)
+    return z.reshape(x.shape)
 
 
 def srgb_encode(linear: np.ndarray) -> np.ndarray:
@@ -135,7 +159,7 @@ def grid_faces(n: int) -> np.ndarray:
                            np.stack([a, d, c], -1).reshape(-1, 3)])
 
 
-def render_video(video: Video, out: Path, frames: int) -> None:
+def render_video(video: Video, out: Path, frames: int, second_order: str) -> None:
     import cv2
     import mitsuba as mi
 
@@ -160,10 +184,11 @@ def render_video(video: Video, out: Path, frames: int) -> None:
         mesh = Path(tmp) / "surface.ply"
         for k in range(frames):
             t = k / FPS
-            offset = surface(video, px, py, t).mean()
-            truth = surface(video, px, py, t) - offset
+            truth = surface(video, px, py, t, second_order)
+            offset = truth.mean()
+            truth = truth - offset
             heights.append(truth.astype(np.float32))
-            z = surface(video, vx, vy, t) - offset
+            z = surface(video, vx, vy, t, second_order) - offset
             write_ply(mesh, np.stack([vx.ravel(), vy.ravel(), z.ravel()], 1), faces)
             scene = mi.load_dict({
                 "type": "scene",
@@ -241,13 +266,18 @@ def main() -> None:
     parser.add_argument("out", type=Path)
     parser.add_argument("--frames", type=int, default=20)
     parser.add_argument("--only", nargs="*", help="video names to make (default: all)")
+    parser.add_argument("--second-order", choices=["interactions", "components"],
+                        default="interactions",
+                        help="bound waves of every pair of components (default), or of each "
+                             "component alone (the test set as first made; see surface())")
     args = parser.parse_args()
     chosen = [v for v in videos() if not args.only or v.name in args.only]
     for video in chosen:
-        render_video(video, args.out / video.name, args.frames)
+        render_video(video, args.out / video.name, args.frames, args.second_order)
         print(video.name, flush=True)
     manifest = args.out / "manifest.json"
-    manifest.write_text(json.dumps([describe(v) for v in videos()], indent=2) + "\n")
+    entries = [{**describe(v), "second_order": args.second_order} for v in videos()]
+    manifest.write_text(json.dumps(entries, indent=2) + "\n")
 
 
 if __name__ == "__main__":
