@@ -104,14 +104,15 @@ def surface(video: Video, x: np.ndarray, y: np.ndarray, t: float,
     """Heights (m) of the video's seas at points (x, y) and time t, to second order; the mean over
     the pixel grid is removed by the caller.
 
-    ``interactions``: every pair of components (i, j) adds its bound waves,
+    ``interactions``: every ordered pair of components (i, j) adds its bound waves,
     ``a_i a_j / 4 [(k_i + k_j) cos(psi_i + psi_j) - |k_i - k_j| cos(psi_i - psi_j)]``, the
-    deep-water kernels of Longuet-Higgins & Stewart (1960) for collinear waves (exact for a
-    unidirectional sea; for components far apart in direction they overstate the interaction).
-    The sum terms give a sea the skewness of real ones, about ``3 k_p sigma`` (crests sharper than
-    troughs). ``components``: each component's own Stokes term only,
-    ``1/2 k a^2 cos(2 psi)``; with tens of components that skewness is about ``k_p sigma / 32``,
-    far below the sampling noise of one patch (the test set as first made).
+    deep-water kernels of Longuet-Higgins & Stewart (1960) for collinear waves. They are exact for
+    a unidirectional sea; for a spread sea they overstate the sum (crest) terms and misstate the
+    difference terms. Together the two give a sea its crest asymmetry, a skewness of
+    ``3 E[z1^2 z2] / sigma^3`` (``scripts/testset/skewness.py``: 0.15-0.26 for this set's seas).
+    ``components``: each component's own Stokes term only, ``1/2 k a^2 cos(2 psi)``; with tens of
+    components the skewness is then below 0.01, far below the sampling noise of one patch (the
+    test set as first made).
     """
     rng = np.random.default_rng(video.seed)
     parts = [np.stack(components(sea, rng)) for sea in video.seas]
@@ -276,7 +277,15 @@ def main() -> None:
         render_video(video, args.out / video.name, args.frames, args.second_order)
         print(video.name, flush=True)
     manifest = args.out / "manifest.json"
-    entries = [{**describe(v), "second_order": args.second_order} for v in videos()]
+    # videos made by an earlier run (--only) keep the second order they were made with
+    earlier = {}
+    if manifest.exists():
+        earlier = {e["name"]: e.get("second_order") for e in json.loads(manifest.read_text())}
+    made = {v.name for v in chosen}
+    entries = []
+    for v in videos():
+        order = args.second_order if v.name in made else earlier.get(v.name, args.second_order)
+        entries.append({**describe(v), "second_order": order})
     manifest.write_text(json.dumps(entries, indent=2) + "\n")
 
 
