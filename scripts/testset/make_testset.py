@@ -16,7 +16,7 @@ Run it with a Python that has Mitsuba (the toolkit does not depend on it)::
 
     python -m venv mitsuba-env && mitsuba-env/bin/pip install mitsuba numpy opencv-python-headless
     mitsuba-env/bin/python scripts/testset/make_testset.py OUT [--frames 20] [--only NAME ...]
-        [--second-order interactions|components]
+        [--second-order interactions|components] [--components 480]
 
 OUT/<video>/frames/00000.png ... are the frames, OUT/<video>/ground_truth.npz the heights
 (T, 1, H, W) metres at the pixel centres (pixel (i, j) at x = (j + 1/2) p, y = (i + 1/2) p), and
@@ -40,6 +40,9 @@ EXTENT = 1.0  # m, the patch
 PIXELS = 128
 FPS = 25.0
 SUPERSAMPLE = 2  # mesh vertices per pixel side
+#: Components per sea (--components): enough for the spectrum to look continuous to the light's
+#: axis scan; the set as first made had 48.
+COMPONENTS = 480
 
 
 @dataclass(frozen=True)
@@ -74,7 +77,7 @@ class Video:
     seed: int
 
 
-def components(sea: Sea, rng: np.random.Generator, count: int = 48):
+def components(sea: Sea, rng: np.random.Generator, count: int = COMPONENTS):
     """(kx, ky, amplitude, phase, omega) arrays of a random-phase realization of ``sea``."""
     kp = 2 * math.pi / sea.peak_wavelength
     k = kp * rng.uniform(*sea.band, count)
@@ -100,9 +103,9 @@ def components(sea: Sea, rng: np.random.Generator, count: int = 48):
 
 
 def surface(video: Video, x: np.ndarray, y: np.ndarray, t: float,
-            second_order: str = "interactions") -> np.ndarray:
-    """Heights (m) of the video's seas at points (x, y) and time t, to second order; the mean over
-    the pixel grid is removed by the caller.
+            second_order: str = "interactions", count: int = COMPONENTS) -> np.ndarray:
+    """Heights (m) of the video's seas, ``count`` components each, at points (x, y) and time t,
+    to second order; the mean over the pixel grid is removed by the caller.
 
     ``interactions``: every ordered pair of components (i, j) adds its bound waves,
     ``a_i a_j / 4 [(k_i + k_j) cos(psi_i + psi_j) - |k_i - k_j| cos(psi_i - psi_j)]``, the
@@ -113,9 +116,15 @@ def surface(video: Video, x: np.ndarray, y: np.ndarray, t: float,
     ``components``: each component's own Stokes term only, ``1/2 k a^2 cos(2 psi)``; with tens of
     components the skewness is then below 0.01, far below the sampling noise of one patch (the
     test set as first made).
+
+    The pair sums take one pass over the components: with ``A = sum a e^(i psi)`` and
+    ``B = sum a k e^(i psi)`` the sum terms are ``Re(A B) / 2``, and with
+    ``|k_i - k_j| = k_i + k_j - 2 min(k_i, k_j)`` the difference terms are
+    ``-Re(B conj(A)) / 2 + sum_m (k_m - k_m+1) |S_m|^2 / 2``, ``S_m`` the sum of
+    ``a e^(i psi)`` over the m components of largest k.
     """
     rng = np.random.default_rng(video.seed)
-    parts = [np.stack(components(sea, rng)) for sea in video.seas]
+    parts = [np.stack(components(sea, rng, count)) for sea in video.seas]
     if second_order == "components":
         z = np.zeros_like(x)
         for kx, ky, a, phase, omega in np.concatenate(parts, axis=1).T:
@@ -127,11 +136,17 @@ def surface(video: Video, x: np.ndarray, y: np.ndarray, t: float,
         raise ValueError(f"second_order must be interactions or components, got {second_order!r}")
     kx, ky, a, phase, omega = np.concatenate(parts, axis=1)
     k = np.hypot(kx, ky)
-    psi = np.outer(kx, x.ravel()) + np.outer(ky, y.ravel()) + (phase - omega * t)[:, None]
-    e = np.exp(1j * psi)  # (components, points)
-    plus = np.outer(a, a) * (k[:, None] + k[None, :]) / 4
-    minus = -np.outer(a, a) * np.abs(k[:, None] - k[None, :]) / 4
-    z = a @ e.real + (e * (plus @ e)).real.sum(0) + (e * (minus @ e.conj())).real.sum(0)
+    order = np.argsort(-k, kind="stable")
+    steps = k[order] - np.append(k[order][1:], 0.0)  # k_m - k_m+1 >= 0, largest k first
+    A = np.zeros(x.size, complex)
+    B = np.zeros(x.size, complex)
+    nested = np.zeros(x.size)  # sum_m (k_m - k_m+1) |S_m|^2, with S_m = A after m components
+    for m, i in enumerate(order):
+        wave = a[i] * np.exp(1j * (kx[i] * x.ravel() + ky[i] * y.ravel() + phase[i] - omega[i] * t))
+        A += wave
+        B += k[i] * wave
+        nested += steps[m] * (A.real**2 + A.imag**2)
+    z = A.real + 0.5 * (A * B).real - 0.5 * (B * A.conj()).real + 0.5 * nested
     return z.reshape(x.shape)
 
 
@@ -160,7 +175,7 @@ def grid_faces(n: int) -> np.ndarray:
                            np.stack([a, d, c], -1).reshape(-1, 3)])
 
 
-def render_video(video: Video, out: Path, frames: int, second_order: str) -> None:
+def render_video(video: Video, out: Path, frames: int, second_order: str, count: int) -> None:
     import cv2
     import mitsuba as mi
 
@@ -185,11 +200,11 @@ def render_video(video: Video, out: Path, frames: int, second_order: str) -> Non
         mesh = Path(tmp) / "surface.ply"
         for k in range(frames):
             t = k / FPS
-            truth = surface(video, px, py, t, second_order)
+            truth = surface(video, px, py, t, second_order, count)
             offset = truth.mean()
             truth = truth - offset
             heights.append(truth.astype(np.float32))
-            z = surface(video, vx, vy, t, second_order) - offset
+            z = surface(video, vx, vy, t, second_order, count) - offset
             write_ply(mesh, np.stack([vx.ravel(), vy.ravel(), z.ravel()], 1), faces)
             scene = mi.load_dict({
                 "type": "scene",
@@ -271,21 +286,26 @@ def main() -> None:
                         default="interactions",
                         help="bound waves of every pair of components (default), or of each "
                              "component alone (the test set as first made; see surface())")
+    parser.add_argument("--components", type=int, default=COMPONENTS,
+                        help=f"components per sea (default {COMPONENTS}; the first set: 48)")
     args = parser.parse_args()
     chosen = [v for v in videos() if not args.only or v.name in args.only]
     for video in chosen:
-        render_video(video, args.out / video.name, args.frames, args.second_order)
+        render_video(video, args.out / video.name, args.frames, args.second_order,
+                     args.components)
         print(video.name, flush=True)
     manifest = args.out / "manifest.json"
-    # videos made by an earlier run (--only) keep the second order they were made with
+    # videos made by an earlier run (--only) keep what they were made with
+    made = {"second_order": args.second_order, "components": args.components}
     earlier = {}
     if manifest.exists():
-        earlier = {e["name"]: e.get("second_order") for e in json.loads(manifest.read_text())}
-    made = {v.name for v in chosen}
+        earlier = {e["name"]: {key: e[key] for key in made if key in e}
+                   for e in json.loads(manifest.read_text())}
+    chosen_names = {v.name for v in chosen}
     entries = []
     for v in videos():
-        order = args.second_order if v.name in made else earlier.get(v.name, args.second_order)
-        entries.append({**describe(v), "second_order": order})
+        how = made if v.name in chosen_names else {**made, **earlier.get(v.name, {})}
+        entries.append({**describe(v), **how})
     manifest.write_text(json.dumps(entries, indent=2) + "\n")
 
 

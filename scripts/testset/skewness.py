@@ -10,8 +10,8 @@ own skewness is small beside its spread, no estimator can find the side. Printed
 * the mean skewness over the first ``--frames`` frames (the frames score.py scores), and its
   standard error over them (the frames are correlated: it understates the spread);
 * the skewness the generator gives the video's sea on average over its random phases (to second
-  order: :func:`expected_skewness`), for the second order the manifest records (``components``
-  where it records none: the set as first made).
+  order: :func:`expected_skewness`), for the second order and the number of components the
+  manifest records (``components`` and 48 where it records none: the set as first made).
 """
 
 from __future__ import annotations
@@ -60,7 +60,9 @@ def main() -> None:
         per_frame = [skewness(z[0]) for z in heights[: args.frames]]
         error = np.std(per_frame) / math.sqrt(len(per_frame))
         rng = np.random.default_rng(made[entry["name"]].seed)
-        parts = np.concatenate([np.stack(components(s, rng)) for s in made[entry["name"]].seas], 1)
+        count = entry.get("components", 48)
+        parts = [np.stack(components(s, rng, count)) for s in made[entry["name"]].seas]
+        parts = np.concatenate(parts, 1)
         kx, ky, a = parts[:3]
         expected = expected_skewness(np.hypot(kx, ky), a, entry.get("second_order", "components"))
         print(f"{entry['name']:36s} {np.mean(per_frame):+9.3f} {error:6.3f} {expected:+9.3f}")
