@@ -102,6 +102,13 @@ def components(sea: Sea, rng: np.random.Generator, count: int = COMPONENTS):
             np.sqrt(G * k))
 
 
+def video_components(video: Video, count: int = COMPONENTS) -> np.ndarray:
+    """(5, n) kx, ky, amplitude, phase, omega of all the video's seas, ``count`` components each,
+    drawn from the video's seed (the same every call)."""
+    rng = np.random.default_rng(video.seed)
+    return np.concatenate([np.stack(components(sea, rng, count)) for sea in video.seas], axis=1)
+
+
 def surface(video: Video, x: np.ndarray, y: np.ndarray, t: float,
             second_order: str = "interactions", count: int = COMPONENTS) -> np.ndarray:
     """Heights (m) of the video's seas, ``count`` components each, at points (x, y) and time t,
@@ -123,26 +130,26 @@ def surface(video: Video, x: np.ndarray, y: np.ndarray, t: float,
     ``-Re(B conj(A)) / 2 + sum_m (k_m - k_m+1) |S_m|^2 / 2``, ``S_m`` the sum of
     ``a e^(i psi)`` over the m components of largest k.
     """
-    rng = np.random.default_rng(video.seed)
-    parts = [np.stack(components(sea, rng, count)) for sea in video.seas]
+    parts = video_components(video, count)
     if second_order == "components":
         z = np.zeros_like(x)
-        for kx, ky, a, phase, omega in np.concatenate(parts, axis=1).T:
+        for kx, ky, a, phase, omega in parts.T:
             theta = kx * x + ky * y - omega * t + phase
             k = math.hypot(kx, ky)
             z += a * np.cos(theta) + 0.5 * k * a * a * np.cos(2 * theta)
         return z
     if second_order != "interactions":
         raise ValueError(f"second_order must be interactions or components, got {second_order!r}")
-    kx, ky, a, phase, omega = np.concatenate(parts, axis=1)
+    kx, ky, a, phase, omega = parts
     k = np.hypot(kx, ky)
     order = np.argsort(-k, kind="stable")
     steps = k[order] - np.append(k[order][1:], 0.0)  # k_m - k_m+1 >= 0, largest k first
     A = np.zeros(x.size, complex)
     B = np.zeros(x.size, complex)
     nested = np.zeros(x.size)  # sum_m (k_m - k_m+1) |S_m|^2, with S_m = A after m components
+    px, py = x.ravel(), y.ravel()
     for m, i in enumerate(order):
-        wave = a[i] * np.exp(1j * (kx[i] * x.ravel() + ky[i] * y.ravel() + phase[i] - omega[i] * t))
+        wave = a[i] * np.exp(1j * (kx[i] * px + ky[i] * py + phase[i] - omega[i] * t))
         A += wave
         B += k[i] * wave
         nested += steps[m] * (A.real**2 + A.imag**2)

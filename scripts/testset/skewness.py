@@ -22,7 +22,7 @@ import math
 from pathlib import Path
 
 import numpy as np
-from make_testset import components, videos
+from make_testset import video_components, videos
 
 
 def skewness(z: np.ndarray) -> float:
@@ -59,11 +59,7 @@ def main() -> None:
         heights = np.load(args.out / entry["name"] / "ground_truth.npz")["heights"]
         per_frame = [skewness(z[0]) for z in heights[: args.frames]]
         error = np.std(per_frame) / math.sqrt(len(per_frame))
-        rng = np.random.default_rng(made[entry["name"]].seed)
-        count = entry.get("components", 48)
-        parts = [np.stack(components(s, rng, count)) for s in made[entry["name"]].seas]
-        parts = np.concatenate(parts, 1)
-        kx, ky, a = parts[:3]
+        kx, ky, a = video_components(made[entry["name"]], entry.get("components", 48))[:3]
         expected = expected_skewness(np.hypot(kx, ky), a, entry.get("second_order", "components"))
         print(f"{entry['name']:36s} {np.mean(per_frame):+9.3f} {error:6.3f} {expected:+9.3f}")
 
