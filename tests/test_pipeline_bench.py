@@ -49,6 +49,7 @@ def test_learned_bench_runs_the_quickstart_tank_and_failures_with_both_stages():
     out = bench_learned(True, torch.device("cpu"))
     assert [r["stage"] for r in out["quickstart"]] == ["pentland", "learned", "learned@estimate"]
     assert out["quickstart"][0]["light_error_deg_mean"] is None
+    assert out["quickstart"][1]["light_error_deg_mean"] is None  # the light given: not estimated
     assert out["quickstart"][2]["light_error_deg_mean"] is not None
     assert all(math.isfinite(r["depth_rmse_mean"]) for r in out["tank"])
     stages = [(r["case"], r["stage"]) for r in out["failures"]]

@@ -69,7 +69,8 @@ def heights(video: Path, entry: dict, stage: str, args) -> dict:
     rel = np.sqrt(((low - truth) ** 2).mean(axis=(1, 2, 3))) / truth.std(axis=(1, 2, 3))
     return {"heightfield_rel": float(rel.mean()),
             "photometric_residual": summary.get("photometric_residual_mean"),
-            "light": summary.get("light")}
+            "light": summary.get("light"), "light_estimate": summary.get("light_estimate"),
+            "light_error_deg": summary.get("light_error_deg_mean")}
 
 
 def fluid(video: Path, entry: dict, stage: str, args) -> dict:

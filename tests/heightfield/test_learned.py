@@ -4,6 +4,7 @@ checkpoint (the default) and the render fit started from it."""
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -21,12 +22,15 @@ from torchfluid.heightfield import (
     read_learned_checkpoint,
     save_learned_checkpoint,
 )
-from torchfluid.heightfield.learned import CHECKPOINT_FORMAT, temporal_windows
+from torchfluid.heightfield.learned import CHECKPOINT_FORMAT, crest_side, temporal_windows
+from torchfluid.heightfield.light_estimate import frame_skewness
 from torchfluid.heightfield.sfs_net import apply_flips, wiener_heights
 from torchfluid.imaging import ImageModel, Light
 from torchfluid.metrics import fit_heights
 from torchfluid.render.lambert import render_lambert
 from torchfluid.scenes import build_scene
+from torchfluid.scenes.families import sample_field
+from torchfluid.train.data import Camera, render
 
 LIGHT = torch.tensor([[0.5, 0.5, math.sqrt(0.5)]])
 
@@ -174,9 +178,10 @@ def test_light_estimate_given_and_estimated():
     with torch.no_grad():
         given(frames)
         z = estimated(frames)
-    assert given.light_estimate.shape == (3, 3)
+    assert given.light_estimate is None  # the light is given, not estimated
     # one estimate for the chunk (a video's light does not change), the one the heights used
-    assert torch.equal(estimated.light_estimate[0], estimated.light_estimate[2])
+    assert estimated.light_estimate.shape == (3, 3)
+    assert torch.equal(estimated.light_estimate[0], estimated.light_estimate[-1])
     with torch.no_grad():
         z_by_hand = net.heights(frames, estimated.light_estimate) * 0.01
     torch.testing.assert_close(z, z_by_hand - z_by_hand.mean(dim=(2, 3), keepdim=True))
@@ -301,3 +306,59 @@ def test_a_plane_is_added_only_where_two_readings_of_it_agree():
             assert abs(added - slope) < 0.1 * slope
         else:
             assert added == 0.0
+
+
+class MirrorNet(torch.nn.Module):
+    """Heights ``z`` (sharp crests) under a light of positive x, ``-z`` under its mirror: what an
+    exact inverse of a Lambertian image gives."""
+
+    takes_light = True
+
+    def heights(self, frames, light):
+        x = torch.linspace(0, 4 * math.pi, frames.shape[-1])
+        z = (torch.cos(x) + 0.3 * torch.cos(2 * x)).expand(frames.shape[0], 1, *frames.shape[-2:])
+        return z * torch.sign(light[:, 0])[:, None, None, None]
+
+
+def test_the_crest_side_is_the_one_of_positive_skewness():
+    frames = torch.rand(3, 1, 8, 16)
+    right = torch.tensor([[0.6, 0.0, 0.8]]).expand(3, 3)
+    mirror = right * torch.tensor([-1.0, -1.0, 1.0])
+    for start in (right, mirror):
+        direction, z = crest_side(MirrorNet(), frames, start)
+        torch.testing.assert_close(direction, right)
+        assert float(frame_skewness(z).min()) > 0
+    mixed = torch.stack([right[0], mirror[1], right[2]])
+    per_sample, _ = crest_side(MirrorNet(), frames, mixed, pooled=False)
+    torch.testing.assert_close(per_sample, right)
+
+
+def _on_the_side_of(direction, light):
+    """Whether the first of (B, 3) ``direction`` has its tilt within 90 deg of ``light``'s."""
+    tilt = Light.from_direction(direction[0].tolist()).tilt_deg
+    return abs((tilt - light.tilt_deg + 180) % 360 - 180) < 90
+
+
+@pytest.mark.slow
+def test_the_shipped_network_takes_the_crests_side_of_the_light():
+    """Swells and wave packets (sharp second-order crests), drawn and rendered as the training
+    data are, under lights from every side: the stage's estimate is on the light's side of its
+    axis on nearly every draw, where the light head's own sign is near chance."""
+    net = read_learned_checkpoint(DEFAULT_CHECKPOINT).network.eval()
+    stage = LearnedStage(net, 0.01, light_input="estimate")
+    rng = np.random.default_rng(7)
+    sided = own = 0
+    draws = 24
+    for _ in range(draws):
+        family = str(rng.choice(["swell", "wave_packets"]))
+        pixel = float(np.exp(rng.uniform(np.log(0.002), np.log(0.02))))
+        field = sample_field(family, rng, pixel, 96 * pixel)
+        z = (field.grid(96, 96, pixel, torch.arange(4, dtype=torch.float64) / 25) / pixel).float()
+        light = Light(float(rng.uniform(0, 360)), float(rng.uniform(25, 50)))
+        frames = render(z - z.mean(dim=(-2, -1), keepdim=True), Camera(light, 0.8, 0.1))[:, None]
+        with torch.no_grad():
+            stage(frames)
+            head = net.estimate_light(frames).pooled().direction()
+        sided += _on_the_side_of(stage.light_estimate, light)
+        own += _on_the_side_of(head, light)
+    assert sided >= 20 and own <= sided - 5  # measured: 21 and 14 of 24

@@ -90,11 +90,15 @@ def test_bench_sfs_quick():
     assert all(v > 0 for v in result["frames_per_second"].values())
     assert result["table"].startswith("| scene | stage |")
     for r in result["rows"]:
-        assert (r["light_error_deg"] is not None) == r["stage"].startswith(
-            ("learned", "lambert_fit@learned")), r
+        assert (r["light_error_deg"] is not None) == (r["stage"] == "learned@estimate"), r
     summary = result["summary"]["learned"]["oblique"]
     assert 0 < summary["mean"] <= summary["worst"] <= 1.0
     assert result["ratio_table"].startswith("paper: RMSE / truth std")
+    sides = result["light_sides"]
+    assert {r["scene"] for r in sides} == kinds and len(sides) == 7
+    assert all(0 <= r["right_side"] <= r["estimates"] for r in sides)
+    assert all(r["estimates"] == 4 and 0 < r["rmse_over_std_given"] for r in sides)
+    assert result["light_sides_table"].splitlines()[-1].startswith("| mean |")
 
 
 @pytest.mark.cuda

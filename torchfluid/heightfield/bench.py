@@ -12,7 +12,8 @@ correlation are measured against ground truth after a least-squares scale (>= 0)
 per frame, averaged over frames; ``rmse_over_std`` is the mean RMSE over the truth's mean std;
 ``image_corr`` is the correlation of the estimate with the input image itself (near -1: the
 estimate is the brightness, rescaled and negated). Speed: frames per second of each stage on
-16-frame chunks at 128 x 128 (median of 3 runs).
+16-frame chunks at 128 x 128 (median of 3 runs). ``light_sides``: ``learned@estimate`` again at
+the oblique slant, under a light from each quadrant (:data:`SIDE_TILTS`).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from torchfluid.heightfield.learned import light_angle_deg
 from torchfluid.heightfield.stage import CLASSICAL_STAGES, build_stage
 from torchfluid.imaging import Light
 from torchfluid.metrics import fit_heights
+from torchfluid.scenes import build_scene
 
 SCENE_KINDS = ("gentle_waves", "slight_waves", "fountain", "surge")
 #: The wave families held out of the learned stage's training (torchfluid.scenes.families), scored
@@ -44,6 +46,10 @@ CONDITIONS = {
     "paper_float": (45.0, 0.81, False),
     "oblique": (45.0, 45.0, True),
 }
+#: Tilts of the light-unknown rows (``light_sides``), one a quadrant at the oblique slant: a light
+#: and its mirror give the same image of inverted heights, so one tilt alone cannot tell an
+#: estimator that reads the side from one biased towards that tilt's half of the circle.
+SIDE_TILTS = (45.0, 135.0, 225.0, 315.0)
 #: Extra variants measured beside each stage's defaults: label -> (stage, overrides).
 VARIANTS = {"tsai_shah@100it": ("tsai_shah", ["heightfield.iterations=100"])}
 #: The learned stage's rows: label -> overrides (its shipped checkpoint unless the bench is given
@@ -89,8 +95,6 @@ def _light_error(stage, light: Light) -> float | None:
 @benchmark("sfs")
 def bench_sfs(quick: bool, device: torch.device) -> dict[str, Any]:
     """Height RMSE / correlation per scene, light and stage, and frames/s at 128 x 128."""
-    from torchfluid.scenes import build_scene
-
     resolution = 32 if quick else 128
     n_frames = 3 if quick else 25
     stages = _stages(quick)
@@ -172,6 +176,9 @@ def bench_sfs(quick: bool, device: torch.device) -> dict[str, Any]:
                 _sync(device)
                 times.append(time.perf_counter() - t0)
         fps[label] = chunk / sorted(times)[1]
+    name, extra = stages["learned@estimate"]
+    sides = light_sides(kinds, resolution, device, [f"heightfield.stage={name}", *extra],
+                        [f"heightfield.stage={stages['learned'][0]}", *stages["learned"][1]])
     return {
         "machine": machine(),
         "device": str(device),
@@ -184,7 +191,66 @@ def bench_sfs(quick: bool, device: torch.device) -> dict[str, Any]:
         "summary": held_out_summary(rows),
         "table": markdown_table(rows, fps, speed_res),
         "ratio_table": ratio_table(rows, fps, speed_res),
+        "light_sides": sides,
+        "light_sides_table": light_sides_table(sides),
     }
+
+
+def light_sides(kinds: list[tuple[str, tuple[int, ...], int]], resolution: int,
+                device: torch.device, overrides: list[str],
+                given: list[str]) -> list[dict[str, Any]]:
+    """``learned@estimate`` at the oblique slant under each of :data:`SIDE_TILTS`, per scene:
+    ``rmse_over_std`` (pooled over the tilts and draws), the mean light error and how many
+    estimates were on the light's side (tilt within 90 deg); and ``rmse_over_std_given``, the
+    same network told the light. ``overrides``, ``given``: the two stages' settings."""
+    _, slant, _ = CONDITIONS["oblique"]
+    rows = []
+    for kind, kind_seeds, frames_n in kinds:
+        rmse, rmse_given, std, errors, sided = [], [], [], [], 0
+        for tilt in SIDE_TILTS:
+            for seed in kind_seeds:
+                base = [f"scene.kind={kind}", f"scene.resolution={resolution}",
+                        f"scene.frames={frames_n}", f"scene.seed={seed}",
+                        f"light.tilt_deg={tilt}", f"light.slant_deg={slant}",
+                        f"device={device.type}"]
+                scene = build_scene(load_config(None, base))
+                truth = scene.heights(device=device)
+                frames = scene.render(truth)
+                stage = build_stage(load_config(None, [*base, *overrides]), device)
+                told = build_stage(load_config(None, [*base, *given]), device)
+                with torch.no_grad():
+                    fit = fit_heights(stage(frames), truth)
+                    rmse_given.append(fit_heights(told(frames), truth).rmse)
+                rmse.append(fit.rmse)
+                std.append(fit.truth_std)
+                errors.append(_light_error(stage, Light(tilt, slant)))
+                found = Light.from_direction(stage.light_estimate[0].tolist()).tilt_deg
+                sided += abs((found - tilt + 180.0) % 360.0 - 180.0) < 90.0
+        rows.append({
+            "scene": kind, "tilts_deg": list(SIDE_TILTS), "seeds": len(kind_seeds),
+            "rmse_over_std": float(torch.cat(rmse).mean() / torch.cat(std).mean()),
+            "rmse_over_std_given": float(torch.cat(rmse_given).mean() / torch.cat(std).mean()),
+            "light_error_deg": float(np.mean(errors)), "right_side": sided,
+            "estimates": len(SIDE_TILTS) * len(kind_seeds),
+        })
+    return rows
+
+
+def light_sides_table(rows: list[dict[str, Any]]) -> str:
+    """The light-unknown rows of :func:`light_sides` as a Markdown table, with their means."""
+    lines = ["| scene | RMSE / truth std | light given | light error deg | on the light's side |",
+             "| --- | ---: | ---: | ---: | ---: |"]
+    for r in rows:
+        lines.append(f"| {r['scene']} | {r['rmse_over_std']:.3f} | "
+                     f"{r['rmse_over_std_given']:.3f} | {r['light_error_deg']:.1f} | "
+                     f"{r['right_side']} of {r['estimates']} |")
+    lines.append(
+        f"| mean | {np.mean([r['rmse_over_std'] for r in rows]):.3f} | "
+        f"{np.mean([r['rmse_over_std_given'] for r in rows]):.3f} | "
+        f"{np.mean([r['light_error_deg'] for r in rows]):.1f} | "
+        f"{sum(r['right_side'] for r in rows)} of {sum(r['estimates'] for r in rows)} |"
+    )
+    return "\n".join(lines)
 
 
 def held_out_summary(rows: list[dict]) -> dict[str, dict[str, dict[str, float]]]:

@@ -13,8 +13,8 @@ A checkpoint is a plain dict, loadable with ``torch.load(weights_only=True)``::
 removes the per-frame mean, as for every stage). A network whose class sets ``takes_light``
 (:class:`~torchfluid.heightfield.sfs_net.SFSUNet`, architecture ``sfs_unet``) also takes the light
 and estimates it: :class:`LearnedStage` gives it the configured light (``heightfield.light_input:
-given``) or its own estimate (``estimate``), and keeps the estimate of the last frames in
-:attr:`LearnedStage.light_estimate` either way.
+given``) or its own estimate (``estimate``, its side chosen by the skewness of the heights:
+:func:`crest_side`), kept in :attr:`LearnedStage.light_estimate`.
 
 ``heightfield.checkpoint`` picks the file; left empty it is :data:`DEFAULT_CHECKPOINT`, the
 network shipped inside the package (trained by ``configs/train/sfs_unet.yaml``, see
@@ -34,6 +34,7 @@ from torch import nn
 
 from torchfluid.config import Config
 from torchfluid.errors import UserError
+from torchfluid.heightfield.light_estimate import frame_skewness
 from torchfluid.heightfield.pentland import with_agreed_mean_slope
 from torchfluid.heightfield.quality import OVERBRIGHT_WARN_FRACTION
 from torchfluid.heightfield.sfs_net import SFSUNet
@@ -46,9 +47,6 @@ CHECKPOINT_FORMAT = "torchfluid.learned/1"
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "sfs_unet.pt"
 #: Where a light-taking network's light comes from (``heightfield.light_input``).
 LIGHT_INPUTS = ("given", "estimate")
-#: Frames of a chunk the light is estimated from when it is only reported (``given``); with
-#: ``estimate`` every frame is.
-REPORT_FRAMES = 4
 
 #: Registered architectures: name -> nn.Module class (built as ``cls(**arch_kwargs)``).
 ARCHITECTURES: dict[str, Callable[..., nn.Module]] = {}
@@ -253,14 +251,39 @@ def temporal_windows(frames: torch.Tensor, k: int) -> torch.Tensor:
     return frames[:, 0][index.to(frames.device)]
 
 
+def crest_side(
+    network: nn.Module, windows: torch.Tensor, direction: torch.Tensor, pooled: bool = True
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The side of an estimated light: ``direction`` (B, 3) or its mirror (tilt + 180 deg),
+    whichever the network's heights of ``windows`` (B, K, H, W) are the more positively skewed
+    under; and those heights (B, 1, H, W).
+
+    The image of ``z`` under a light is that of ``-z`` under its mirror, so only the waves' shape
+    tells the two apart: crests are sharper than troughs (positive skewness). A light head's own
+    sign learns that cue poorly from a pooled feature; the skewness of the heights reads it
+    directly. ``pooled``: one side for all B (the frames of one video), from the summed evidence;
+    else one per sample. An exact tie keeps ``direction``.
+    """
+    mirror = direction * direction.new_tensor([-1.0, -1.0, 1.0])
+    z = network.heights(windows, direction)
+    z_mirror = network.heights(windows, mirror)
+    evidence = frame_skewness(z_mirror) - frame_skewness(z)
+    if pooled:
+        evidence = evidence.sum().expand_as(evidence)
+    flip = (evidence > 0).to(direction.device)
+    return (torch.where(flip[:, None], mirror, direction),
+            torch.where(flip[:, None, None, None], z_mirror, z))
+
+
 class LearnedStage(HeightFieldStage):
     """A network (frames -> heights in pixel units) as a height-field stage.
 
     For a network that takes the light (``takes_light``), the light is ``light`` when
-    ``light_input`` is ``given``, or the network's own estimate (pooled over the frames of each
-    call: a video's light does not change) when it is ``estimate``. Either way the estimate of the
-    last call is kept in :attr:`light_estimate`, (T, 3) unit vectors towards the light (with
-    ``given`` it is only reported, and made from :data:`REPORT_FRAMES` frames of the call).
+    ``light_input`` is ``given``, or the network's own estimate when it is ``estimate``: its
+    light head's, pooled over the frames of each call (a video's light does not change), with
+    the side chosen by :func:`crest_side`. The estimate of the last call is kept in
+    :attr:`light_estimate`, (T, 3) unit vectors towards the light (None with ``given``: the light
+    is not estimated).
 
     A network that reads each frame relative to its mean brightness (its class sets
     ``relative_brightness``, as ``sfs_unet``) cannot see the frame's mean slope (a tilted plane, as
@@ -333,25 +356,17 @@ class LearnedStage(HeightFieldStage):
             z = self.network(frames)
         else:
             windows = temporal_windows(frames, int(getattr(self.network, "frames", 1)))
-            estimate = None
-            if getattr(self.network, "light_head", None) is not None:
-                seen = windows
-                if self.light_input == "given" and windows.shape[0] > REPORT_FRAMES:
-                    # only reported: a few frames of the chunk are enough
-                    pick = torch.linspace(0, windows.shape[0] - 1, REPORT_FRAMES).round().long()
-                    seen = windows[pick.to(windows.device)]
-                pooled = self.network.estimate_light(seen).pooled().direction()
-                estimate = pooled[:1].expand(frames.shape[0], 3)
-            self.light_estimate = estimate
             if self.light_input == "estimate":
-                if estimate is None:
+                if getattr(self.network, "light_head", None) is None:
                     raise UserError("heightfield.light_input = 'estimate' needs a network with a "
                                     "light head; this checkpoint has none")
-                directions = estimate
+                # every frame's crests count: on a few frames the skewness is a noisy cue
+                pooled = self.network.estimate_light(windows).pooled().direction()
+                self.light_estimate, z = crest_side(self.network, windows, pooled)
             else:
-                directions = torch.tensor(self.light.direction(), dtype=frames.dtype,
-                                          device=frames.device).expand(frames.shape[0], 3)
-            z = self.network.heights(windows, directions)
+                light = torch.tensor(self.light.direction(), dtype=frames.dtype,
+                                     device=frames.device).expand(frames.shape[0], 3)
+                z = self.network.heights(windows, light)
         if not isinstance(z, torch.Tensor) or z.shape != frames.shape:
             shape = tuple(z.shape) if isinstance(z, torch.Tensor) else type(z).__name__
             raise UserError(

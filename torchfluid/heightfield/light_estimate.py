@@ -136,11 +136,22 @@ def estimate_tilt(brightness: Tensor) -> TiltScan:
     return TiltScan(float(tilts[best]), float(width * TILT_STEP), tilts, unexplained)
 
 
+def frame_skewness(heights: Tensor) -> Tensor:
+    """(T,) skewness of each of (T, 1, H, W) heights (float64; > 0: crests sharper than troughs).
+
+    >>> x = torch.linspace(0, 2 * math.pi, 64)
+    >>> wave = torch.cos(x) + 0.2 * torch.cos(2 * x)  # a Stokes wave: sharp crests
+    >>> bool(frame_skewness(wave.expand(1, 1, 64, 64))[0] > 0)
+    True
+    """
+    z = heights.double() - heights.double().mean(dim=(-2, -1), keepdim=True)
+    m2 = z.pow(2).mean(dim=(-3, -2, -1)).clamp_min(1e-30)
+    return z.pow(3).mean(dim=(-3, -2, -1)) / m2.pow(1.5)
+
+
 def heights_skewness(heights: Tensor) -> float:
     """Mean skewness of (T, 1, H, W) heights over their frames."""
-    z = heights.double() - heights.double().mean(dim=(-2, -1), keepdim=True)
-    m2 = z.pow(2).mean(dim=(-2, -1)).clamp_min(1e-30)
-    return float((z.pow(3).mean(dim=(-2, -1)) / m2.pow(1.5)).mean())
+    return float(frame_skewness(heights).mean())
 
 
 def slant_from_mean(brightness: Tensor, model: ImageModel, heights: Tensor | None = None) -> Tensor:

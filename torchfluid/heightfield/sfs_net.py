@@ -21,7 +21,9 @@ The light estimator (:class:`LightHead`) sees the contrast alone and returns the
 (the tilt modulo 180 deg, as ``(cos 2 tau, sin 2 tau)``), its slant and a sign: the image of
 heights ``z`` under the light ``(lx, ly, lz)`` is exactly the image of ``-z`` under
 ``(-lx, -ly, lz)`` (Lambert and Blinn-Phong alike), so only the shape of the waves (crests sharper
-than troughs) tells the two apart.
+than troughs) tells the two apart. The sign reads that cue poorly (near chance on the training
+families); the learned stage keeps it only as its first guess and takes the side from the
+skewness of the heights (:func:`torchfluid.heightfield.learned.crest_side`).
 """
 
 from __future__ import annotations

@@ -51,6 +51,7 @@ from torchfluid.config import dump_yaml, to_dict
 from torchfluid.errors import UserError, error_line
 from torchfluid.heightfield.learned import (
     ARCHITECTURES,
+    crest_side,
     light_angle_deg,
     save_learned_checkpoint,
 )
@@ -244,8 +245,8 @@ def pentland_baseline(batch: Batch) -> float:
 @torch.no_grad()
 def validate(net: SFSUNet, sets: dict[str, Batch], device: torch.device) -> dict[str, Any]:
     """Per set: ``rmse_rel`` under the given light and under the light head's estimate (per
-    frame), the light error (degrees, and the axis error modulo 180 deg); and their means and
-    worst over the sets."""
+    frame, its side by :func:`~torchfluid.heightfield.learned.crest_side`), the light error
+    (degrees, and the axis error modulo 180 deg); and their means and worst over the sets."""
     net.eval()
     per: dict[str, dict[str, float | None]] = {}
     for name, batch in sets.items():
@@ -255,9 +256,9 @@ def validate(net: SFSUNet, sets: dict[str, Batch], device: torch.device) -> dict
                                         "rmse_rel_estimated": None, "light_error_deg": None,
                                         "light_axis_error_deg": None}
         if net.light_head is not None:
-            est = net.estimate_light(b.frames)
-            direction = est.direction()
-            row["rmse_rel_estimated"] = rmse_rel(net.heights(b.frames, direction), b.heights)
+            direction, z_est = crest_side(net, b.frames, net.estimate_light(b.frames).direction(),
+                                          pooled=False)
+            row["rmse_rel_estimated"] = rmse_rel(z_est, b.heights)
             err = light_angle_deg(direction, b.light)
             flipped = direction * direction.new_tensor([-1.0, -1.0, 1.0])
             axis_err = torch.minimum(err, light_angle_deg(flipped, b.light))
