@@ -24,7 +24,7 @@ from torchfluid.heightfield import (
 )
 from torchfluid.heightfield.learned import CHECKPOINT_FORMAT, crest_side, temporal_windows
 from torchfluid.heightfield.light_estimate import frame_skewness
-from torchfluid.heightfield.sfs_net import apply_flips, wiener_heights
+from torchfluid.heightfield.sfs_net import LightEstimate, apply_flips, wiener_heights
 from torchfluid.imaging import ImageModel, Light
 from torchfluid.metrics import fit_heights
 from torchfluid.render.lambert import render_lambert
@@ -205,10 +205,25 @@ class FlatNet(torch.nn.Module):
         return torch.zeros_like(frames)
 
 
+class FlatEstimatingNet(FlatNet):
+    """:class:`FlatNet` with a light head that finds ``light`` exactly."""
+
+    light_head = True
+
+    def __init__(self, light):
+        super().__init__()
+        self.found = light
+
+    def estimate_light(self, frames):
+        b, tau = frames.shape[0], self.found.tilt
+        axis = torch.tensor([[math.cos(2 * tau), math.sin(2 * tau)]]).expand(b, 2)
+        return LightEstimate(axis, torch.full((b,), self.found.slant), torch.ones(b))
+
+
 def test_the_plane_is_added_where_the_camera_shows_it():
     """A tilted surface (slope 0.08 along the light) under a known camera: the stage over a
-    mean-relative network recovers the tilt; not under its own light estimate, not without an
-    absolute camera, and not on a frame with over-bright pixels."""
+    mean-relative network recovers the tilt, under the given light and under its own estimate;
+    not without an absolute camera, and not on a frame with over-bright pixels."""
     light = Light(30.0, 45.0)
     camera = ImageModel(light, 0.01, albedo=0.8, ambient=0.1, brightness="shading")
     n = 32
@@ -225,8 +240,11 @@ def test_the_plane_is_added_where_the_camera_shows_it():
     assert float((z - truth).abs().max()) < 0.02 * float(truth.abs().max())
     relative = ImageModel(light, 0.01, brightness="mean")
     assert not LearnedStage(FlatNet(), 0.01, light=light, model=relative).adds_plane
-    assert not LearnedStage(FlatNet(), 0.01, light=light, light_input="estimate",
-                            model=camera).adds_plane
+    estimating = LearnedStage(FlatEstimatingNet(light), camera.pixel_size, light_input="estimate",
+                              model=camera)
+    with torch.no_grad():
+        z = estimating(frames)
+    assert float((z - truth).abs().max()) < 0.02 * float(truth.abs().max())
     assert not LearnedStage(TinyHeightNet(), 0.01, light=light, model=camera).adds_plane
     assert not LearnedStage(FlatNet(), 0.01, light=light, model=camera, mean_slope=False).adds_plane
     learned = ["heightfield.stage=learned"]

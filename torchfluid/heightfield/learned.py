@@ -291,8 +291,8 @@ class LearnedStage(HeightFieldStage):
     mean slope) with the camera known (``model`` with an absolute reflectance), that plane is read
     from the mean reflectance as ``pentland`` reads it
     (:func:`~torchfluid.heightfield.pentland.with_mean_slope`) and added to its heights, under the
-    given light only (the plane lies along the light's tilt, and the network's own estimate is
-    too often the mirror light for a plane read along it to help). The waves' own darkening
+    light in use: the given one, or the network's own estimate (the plane lies along the light's
+    tilt, so a mirrored estimate inverts it with the waves). The waves' own darkening
     enters that reading, and the network's slope energy is often off, so a frame gets the plane
     only where ``pentland``'s linear heights read the same plane
     (:func:`~torchfluid.heightfield.pentland.with_agreed_mean_slope`), and not where it has
@@ -335,7 +335,7 @@ class LearnedStage(HeightFieldStage):
         self.regularization = float(regularization)
         #: whether :meth:`estimate` adds the plane of the mean reflectance (see above)
         self.adds_plane = (
-            bool(getattr(network, "relative_brightness", False)) and light_input == "given"
+            bool(getattr(network, "relative_brightness", False))
             and model is not None and model.absolute and mean_slope
         )
         #: (T, 3) the network's light estimate for the frames of the last call, or None.
@@ -373,10 +373,13 @@ class LearnedStage(HeightFieldStage):
                 f"the learned network returned {shape} for frames {tuple(frames.shape)}: its "
                 "architecture must map (T, 1, H, W) frames to (T, 1, H, W) heights"
             )
-        if self.adds_plane and self.model is not None and self.light is not None:
+        light = (Light.from_direction(self.light_estimate[0].tolist())
+                 if self.light_input == "estimate" and self.light_estimate is not None
+                 else self.light)
+        if self.adds_plane and self.model is not None and light is not None:
             shares = self.model.overbright_fraction(frames)
             z = with_agreed_mean_slope(
-                z, self.model.reflectance(frames), self.light, self.regularization,
+                z, self.model.reflectance(frames), light, self.regularization,
                 None if shares is None else shares <= OVERBRIGHT_WARN_FRACTION,
             )
         return z
