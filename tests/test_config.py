@@ -38,6 +38,17 @@ def test_overrides_parse_yaml_values():
     assert cfg.fluid.spacing == "auto"
 
 
+@pytest.mark.parametrize("overrides, tilt, estimator", [
+    (["light=auto", "light.estimator=learned"], "auto", "learned"),
+    (["light.estimator=learned", "light=auto"], "auto", "learned"),  # kept: it cannot be auto
+    (["light.tilt_deg=30", "light=auto"], "auto", "classical"),  # the later one wins
+    (["light=auto", "light.tilt_deg=30"], 30.0, "classical"),
+])
+def test_a_section_set_to_auto_keeps_the_keys_that_cannot_be_auto(overrides, tilt, estimator):
+    light = load_config(None, overrides).light
+    assert (light.tilt_deg, light.slant_deg, light.estimator) == (tilt, "auto", estimator)
+
+
 def test_int_accepted_for_float():
     assert load_config(None, ["sph.gravity=9"]).sph.gravity == 9.0
 

@@ -84,8 +84,14 @@ class LightConfig:
         45.0,
         "Slant sigma: angle between the light and the view axis, degrees (the paper: 0.81, "
         "configs/paper.yaml; an oblique light gives SFS a linear signal to invert), or auto "
-        "(needs the camera's albedo: video.camera.albedo).",
+        "(needs the camera's albedo: video.camera.albedo, unless the estimator is learned).",
         ge=0.0, lt=90.0,
+    )
+    estimator: Literal["classical", "learned"] = param(
+        "classical",
+        "What estimates the auto angles: classical (the frames' spectrum, the heights' skewness "
+        "and, for the slant, the mean brightness with the albedo given) or learned (the learned "
+        "stage's network, heightfield.checkpoint: no camera needed).",
     )
 
 
@@ -744,15 +750,24 @@ def _merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+#: Key of an override dict that stands for "section: auto" beside the section's other keys, so
+#: that ``light=auto light.estimator=learned`` (in either order) keeps both. Its value holds the
+#: keys set before it, of which those that cannot be auto survive.
+SECTION_AUTO = "<auto>"
+
+
 def _set_dotted(raw: dict[str, Any], key: str, value: Any) -> None:
     parts = key.split(".")
     node = raw
     for part in parts[:-1]:
         child = node.get(part)
         if not isinstance(child, dict):
-            child = {}
+            child = {SECTION_AUTO: {}} if child == AUTO else {}
             node[part] = child
         node = child
+    earlier = node.get(parts[-1])
+    if value == AUTO and isinstance(earlier, dict):
+        value = {SECTION_AUTO: earlier}
     node[parts[-1]] = value
 
 
@@ -763,11 +778,16 @@ def _dataclass_type(cls: type, name: str) -> type | None:
 
 def _build(cls: type, raw: Any, prefix: str) -> Any:
     where = prefix.rstrip(".") or "the top level"
-    if raw == AUTO and prefix:
+    if (raw == AUTO or (isinstance(raw, dict) and SECTION_AUTO in raw)) and prefix:
         # "section: auto": every field of the section that accepts auto
-        raw = {f.name: AUTO for f in dataclasses.fields(cls) if _accepts_auto(cls, f.name)}
-        if not raw:
+        auto = {f.name: AUTO for f in dataclasses.fields(cls) if _accepts_auto(cls, f.name)}
+        if not auto:
             raise ConfigError(f"{where} = 'auto' is not accepted: no field of it can be auto")
+        later = raw if isinstance(raw, dict) else {}
+        earlier = later.get(SECTION_AUTO) or {}
+        kept = {k: v for k, v in earlier.items()
+                if k in {f.name for f in dataclasses.fields(cls)} and k not in auto}
+        raw = {**kept, **auto, **{k: v for k, v in later.items() if k != SECTION_AUTO}}
     if not isinstance(raw, dict):
         raise ConfigError(f"{where} must be a mapping, got {raw!r}")
     names = [f.name for f in dataclasses.fields(cls)]

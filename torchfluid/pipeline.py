@@ -45,6 +45,7 @@ from torchfluid.guidance.targets import (
     target_grid,
     target_grid_shape,
 )
+from torchfluid.heightfield.learned import estimate_light_learned
 from torchfluid.heightfield.light_estimate import LightEstimate, estimate_light
 from torchfluid.heightfield.photometric import PhotometricFit, flat_warning, photometric_fit
 from torchfluid.heightfield.quality import (
@@ -342,7 +343,9 @@ def guidance_hook(
 
 def resolve_light(cfg: Config, frames: Tensor) -> tuple[Config, LightEstimate]:
     """``cfg`` with its ``auto`` light angles estimated from ``frames`` (the input's first chunk:
-    :func:`~torchfluid.heightfield.light_estimate.estimate_light`), and the light used.
+    :func:`~torchfluid.heightfield.light_estimate.estimate_light`, or with ``light.estimator:
+    learned`` :func:`~torchfluid.heightfield.learned.estimate_light_learned`), and the light
+    used.
 
     Raises:
         ConfigError: ``light.slant_deg: auto`` without the camera's albedo.
@@ -353,13 +356,28 @@ def resolve_light(cfg: Config, frames: Tensor) -> tuple[Config, LightEstimate]:
         return cfg, LightEstimate(light, False, False, 0.0, 0.0, "given")
     known = replace(cfg, light=replace(cfg.light, tilt_deg=0.0 if tilt == "auto" else tilt,
                                        slant_deg=45.0 if slant == "auto" else slant))
-    try:
-        estimate = estimate_light(
-            frames, ImageModel.from_config(known), None if tilt == "auto" else float(tilt),
-            None if slant == "auto" else float(slant),
-        )
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from None
+    given_tilt = None if tilt == "auto" else float(tilt)
+    given_slant = None if slant == "auto" else float(slant)
+    if cfg.light.estimator == "learned":
+        learned = replace(known, heightfield=replace(known.heightfield, stage="learned",
+                                                     light_input="estimate"))
+        model = ImageModel.from_config(known)
+        stage = build_stage(learned, frames.device)
+        estimate = estimate_light_learned(frames, stage, given_tilt, given_slant)
+        if model.absolute and given_slant is None:
+            # with the albedo given the mean brightness fixes the slant far better than the
+            # network does, and an absolute reflectance read at a wrong slant is a wrong plane
+            from_mean = estimate_light(frames, model, estimate.light.tilt_deg, None)
+            estimate = replace(from_mean, tilt_estimated=estimate.tilt_estimated,
+                               tilt_uncertainty_deg=estimate.tilt_uncertainty_deg,
+                               tilt_side=estimate.tilt_side,
+                               estimator="learned (the slant from the mean brightness)")
+    else:
+        try:
+            estimate = estimate_light(frames, ImageModel.from_config(known), given_tilt,
+                                      given_slant)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
     resolved = replace(cfg, light=replace(cfg.light, tilt_deg=estimate.light.tilt_deg,
                                           slant_deg=estimate.light.slant_deg))
     return resolved, estimate
@@ -384,6 +402,13 @@ def light_warnings(estimate: LightEstimate, tolerance_deg: float = 5.0) -> list[
         warnings.append(
             f"light.slant_deg estimated as {estimate.light.slant_deg:.1f} deg varies by +-"
             f"{estimate.slant_uncertainty_deg:.0f} deg between frames"
+        )
+    if estimate.estimator.startswith("learned") and (estimate.tilt_estimated
+                                                     or estimate.slant_estimated):
+        warnings.append(
+            "the light was estimated by the learned stage's network (light.estimator: learned): "
+            "its uncertainty is the spread between frames only, not the network's own error "
+            "(docs/learned.md has it measured); give the angles you know"
         )
     return warnings
 

@@ -127,7 +127,8 @@ def test_the_slant_comes_from_the_mean_brightness_with_the_albedo_given():
 @pytest.mark.slow
 def test_light_auto_in_a_run_reports_the_estimate(tmp_path):
     """A video of the fountain (torchfluid synth, lossless frames) read with its camera given
-    and its light unknown: the slant comes back, and metrics.json says what was estimated."""
+    and its light unknown: the slant comes back, and metrics.json says what was estimated. With
+    the camera unknown too, only the learned estimator can read the slant."""
     from torchfluid.run import run_heights
     from torchfluid.runtime import read_json
     from torchfluid.scenes import write_scene
@@ -139,12 +140,31 @@ def test_light_auto_in_a_run_reports_the_estimate(tmp_path):
         run_heights(load_config(None, ["light=auto"]), tmp_path / "never", progress=False)
     with pytest.raises(ConfigError, match="the light is 'auto' here"):
         build_stage(load_config(None, ["light=auto", "video.path=clip.mp4"]))
-    cfg = load_config(None, [f"video.path={tmp_path / 'clip' / 'frames'}", "light=auto",
-                             f"video.pixel_size={1 / 64}", "video.camera.albedo=0.8",
-                             "video.camera.ambient=0.1"])
+    cfg_overrides = [f"video.path={tmp_path / 'clip' / 'frames'}", "light=auto",
+                     f"video.pixel_size={1 / 64}", "video.camera.albedo=0.8",
+                     "video.camera.ambient=0.1"]
+    cfg = load_config(None, cfg_overrides)
     run = run_heights(cfg, tmp_path / "run", progress=False)
     light = read_json(run / "metrics.json")["summary"]["light"]
-    assert light["tilt"] == light["slant"] == "estimated"
+    assert light["tilt"] == light["slant"] == "estimated" and light["estimator"] == "classical"
+    assert light["slant_deg"] == pytest.approx(35.0, abs=1.0)
+    # the camera unknown: the classical slant needs the albedo, the network does not
+    unknown = [f"video.path={tmp_path / 'clip' / 'frames'}", "light=auto",
+               f"video.pixel_size={1 / 64}"]
+    with pytest.raises(ConfigError, match="needs the camera's albedo"):
+        run_heights(load_config(None, unknown), tmp_path / "never", progress=False)
+    learned = load_config(None, [*unknown, "light.estimator=learned"])
+    run = run_heights(learned, tmp_path / "learned", progress=False)
+    light = read_json(run / "metrics.json")["summary"]["light"]
+    assert light["tilt"] == light["slant"] == "estimated" and light["estimator"] == "learned"
+    found = torch.tensor(Light(light["tilt_deg"], light["slant_deg"]).direction())
+    truth = torch.tensor(Light(20.0, 35.0).direction())
+    assert math.degrees(math.acos(float(found @ truth))) < 20  # measured: 14 deg
+    # the camera given: the network's tilt, the slant from the mean brightness
+    both = load_config(None, [*cfg_overrides, "light.estimator=learned"])
+    run = run_heights(both, tmp_path / "both", progress=False)
+    light = read_json(run / "metrics.json")["summary"]["light"]
+    assert light["estimator"] == "learned (the slant from the mean brightness)"
     assert light["slant_deg"] == pytest.approx(35.0, abs=1.0)
 
 

@@ -24,6 +24,7 @@ minimal reference architecture.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,7 +35,7 @@ from torch import nn
 
 from torchfluid.config import Config
 from torchfluid.errors import UserError
-from torchfluid.heightfield.light_estimate import frame_skewness
+from torchfluid.heightfield.light_estimate import LightEstimate, frame_skewness
 from torchfluid.heightfield.pentland import with_agreed_mean_slope
 from torchfluid.heightfield.quality import OVERBRIGHT_WARN_FRACTION
 from torchfluid.heightfield.sfs_net import SFSUNet
@@ -396,6 +397,40 @@ class LearnedStage(HeightFieldStage):
 
     def extra_repr(self) -> str:
         return f"light_input={self.light_input}, " + super().extra_repr()
+
+
+def estimate_light_learned(frames: torch.Tensor, stage: LearnedStage, tilt: float | None,
+                           slant: float | None) -> LightEstimate:
+    """The light of ``frames`` (T, 1, H, W) by ``stage``'s own estimate (``light.estimator:
+    learned``): the given angles as they are, the others the network's (its light head pooled
+    over the frames, the side by :func:`crest_side`). The uncertainties are the spread of the
+    head's per-frame axes and slants over ``sqrt(T)``; the head's own error is not in them.
+
+    Raises:
+        UserError: the stage's network has no light head.
+        ValueError: ``stage`` does not estimate the light (``light_input`` is not ``estimate``).
+    """
+    if stage.light_input != "estimate":
+        raise ValueError("the stage must estimate the light (light_input = 'estimate')")
+    with torch.no_grad():
+        stage(frames)
+        windows = temporal_windows(frames, int(getattr(stage.network, "frames", 1)))
+        each = stage.network.estimate_light(windows)
+    found = Light.from_direction(stage.light_estimate[0].tolist())
+    axes = torch.rad2deg(0.5 * torch.atan2(each.axis[:, 1], each.axis[:, 0])).double()
+    off_axis = torch.remainder(axes - found.tilt_deg + 90.0, 180.0) - 90.0
+    root = math.sqrt(frames.shape[0])
+    spread = (lambda x: float(x.std()) / root) if frames.shape[0] > 1 else (lambda x: 0.0)
+    light = Light(found.tilt_deg if tilt is None else float(tilt),
+                  found.slant_deg if slant is None else float(slant))
+    return LightEstimate(
+        light, tilt is None, slant is None,
+        spread(off_axis) if tilt is None else 0.0,
+        spread(torch.rad2deg(each.slant.double())) if slant is None else 0.0,
+        "the learned stage's estimate (its side by the heights' skewness: crests are sharper "
+        "than troughs)" if tilt is None else "given",
+        estimator="learned",
+    )
 
 
 def checkpoint_path(cfg: Config) -> Path:

@@ -81,6 +81,9 @@ class LightEstimate:
         slant_uncertainty_deg: the spread of the per-frame slants over sqrt(frames) (0 when
             given).
         tilt_side: how the side of the tilt was chosen (``given`` or the heights' skewness).
+        estimator: ``classical`` (:func:`estimate_light`), ``learned`` (the learned stage's
+            network: :func:`torchfluid.heightfield.learned.estimate_light_learned`), or
+            ``learned (the slant from the mean brightness)`` (with the camera's albedo given).
     """
 
     light: Light
@@ -89,6 +92,7 @@ class LightEstimate:
     tilt_uncertainty_deg: float
     slant_uncertainty_deg: float
     tilt_side: str
+    estimator: str = "classical"
 
     def describe(self) -> dict[str, Any]:
         """Plain types, for metrics.json."""
@@ -98,6 +102,7 @@ class LightEstimate:
             "slant": "estimated" if self.slant_estimated else "given",
             "tilt_uncertainty_deg": self.tilt_uncertainty_deg,
             "slant_uncertainty_deg": self.slant_uncertainty_deg, "tilt_side": self.tilt_side,
+            "estimator": self.estimator,
         }
 
 
