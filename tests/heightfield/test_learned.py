@@ -22,7 +22,12 @@ from torchfluid.heightfield import (
     read_learned_checkpoint,
     save_learned_checkpoint,
 )
-from torchfluid.heightfield.learned import CHECKPOINT_FORMAT, crest_side, temporal_windows
+from torchfluid.heightfield.learned import (
+    CHECKPOINT_FORMAT,
+    crest_side,
+    estimate_light_learned,
+    temporal_windows,
+)
 from torchfluid.heightfield.light_estimate import frame_skewness
 from torchfluid.heightfield.sfs_net import LightEstimate, apply_flips, wiener_heights
 from torchfluid.imaging import ImageModel, Light
@@ -192,6 +197,11 @@ def test_light_estimate_given_and_estimated():
     no_head = LearnedStage(SFSUNet(widths=(4,), light_width=0), 0.01, light_input="estimate")
     with pytest.raises(UserError, match="needs a network with a light head"):
         no_head(frames)
+    with pytest.raises(UserError, match="light.estimator = 'learned' needs a network with a"):
+        estimate_light_learned(frames, no_head, None, None)
+    found = estimate_light_learned(frames, estimated, None, 35.0)
+    assert found.tilt_estimated and not found.slant_estimated and found.estimator == "learned"
+    assert found.light.slant_deg == 35.0 and found.slant_uncertainty_deg == 0.0
 
 
 class FlatNet(torch.nn.Module):

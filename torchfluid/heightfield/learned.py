@@ -412,6 +412,9 @@ def estimate_light_learned(frames: torch.Tensor, stage: LearnedStage, tilt: floa
     """
     if stage.light_input != "estimate":
         raise ValueError("the stage must estimate the light (light_input = 'estimate')")
+    if getattr(stage.network, "light_head", None) is None:
+        raise UserError("light.estimator = 'learned' needs a network with a light head; this "
+                        "checkpoint (heightfield.checkpoint) has none")
     with torch.no_grad():
         stage(frames)
         windows = temporal_windows(frames, int(getattr(stage.network, "frames", 1)))
