@@ -43,6 +43,7 @@ def test_overrides_parse_yaml_values():
     (["light.estimator=learned", "light=auto"], "auto", "learned"),  # kept: it cannot be auto
     (["light.tilt_deg=30", "light=auto"], "auto", "classical"),  # the later one wins
     (["light=auto", "light.tilt_deg=30"], 30.0, "classical"),
+    (["light.estimator=learned", "light=auto", "light=auto"], "auto", "learned"),
 ])
 def test_a_section_set_to_auto_keeps_the_keys_that_cannot_be_auto(overrides, tilt, estimator):
     light = load_config(None, overrides).light

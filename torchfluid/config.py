@@ -767,7 +767,8 @@ def _set_dotted(raw: dict[str, Any], key: str, value: Any) -> None:
         node = child
     earlier = node.get(parts[-1])
     if value == AUTO and isinstance(earlier, dict):
-        value = {SECTION_AUTO: earlier}
+        older = earlier.get(SECTION_AUTO) or {}
+        value = {SECTION_AUTO: {**older, **{k: v for k, v in earlier.items() if k != SECTION_AUTO}}}
     node[parts[-1]] = value
 
 

@@ -348,25 +348,27 @@ def resolve_light(cfg: Config, frames: Tensor) -> tuple[Config, LightEstimate]:
     used.
 
     Raises:
-        ConfigError: ``light.slant_deg: auto`` without the camera's albedo.
+        ConfigError: ``light.slant_deg: auto`` without the camera's albedo (classical).
+        UserError: ``light.estimator: learned`` with a checkpoint that cannot estimate the light.
     """
     tilt, slant = cfg.light.tilt_deg, cfg.light.slant_deg
     if tilt != "auto" and slant != "auto":
         light = Light.from_config(cfg.light)
-        return cfg, LightEstimate(light, False, False, 0.0, 0.0, "given")
+        return cfg, LightEstimate(light, False, False, 0.0, 0.0, "given", estimator="given")
     known = replace(cfg, light=replace(cfg.light, tilt_deg=0.0 if tilt == "auto" else tilt,
                                        slant_deg=45.0 if slant == "auto" else slant))
     given_tilt = None if tilt == "auto" else float(tilt)
     given_slant = None if slant == "auto" else float(slant)
-    if cfg.light.estimator == "learned":
+    model = ImageModel.from_config(known)
+    # with the albedo given the mean brightness fixes the slant far better than the network does,
+    # and an absolute reflectance read at a wrong slant is a wrong plane: the network is asked
+    # for the tilt, and for the slant only without the albedo
+    if cfg.light.estimator == "learned" and (given_tilt is None or not model.absolute):
         learned = replace(known, heightfield=replace(known.heightfield, stage="learned",
                                                      light_input="estimate"))
-        model = ImageModel.from_config(known)
         stage = build_stage(learned, frames.device)
         estimate = estimate_light_learned(frames, stage, given_tilt, given_slant)
         if model.absolute and given_slant is None:
-            # with the albedo given the mean brightness fixes the slant far better than the
-            # network does, and an absolute reflectance read at a wrong slant is a wrong plane
             from_mean = estimate_light(frames, model, estimate.light.tilt_deg, None)
             estimate = replace(from_mean, tilt_estimated=estimate.tilt_estimated,
                                tilt_uncertainty_deg=estimate.tilt_uncertainty_deg,
@@ -374,8 +376,7 @@ def resolve_light(cfg: Config, frames: Tensor) -> tuple[Config, LightEstimate]:
                                estimator="learned (the slant from the mean brightness)")
     else:
         try:
-            estimate = estimate_light(frames, ImageModel.from_config(known), given_tilt,
-                                      given_slant)
+            estimate = estimate_light(frames, model, given_tilt, given_slant)
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
     resolved = replace(cfg, light=replace(cfg.light, tilt_deg=estimate.light.tilt_deg,

@@ -124,6 +124,21 @@ def test_the_slant_comes_from_the_mean_brightness_with_the_albedo_given():
         estimate_light(frames, relative, tilt=60.0, slant=None)
 
 
+def test_the_learned_estimator_leaves_the_slant_to_the_mean_with_the_albedo_given():
+    """``light.estimator: learned`` with the tilt given and the albedo known: the network has
+    nothing better to offer, the classical slant is taken; nothing auto: nothing estimated."""
+    from torchfluid.pipeline import resolve_light
+
+    frames = frames_of(periodic_waves(), Light(60.0, 32.0)).float()
+    video = ["video.path=clip.mp4", f"video.pixel_size={PIXEL}", "video.camera.albedo=0.7",
+             "video.camera.ambient=0.05", "light.estimator=learned"]
+    _, found = resolve_light(load_config(None, [*video, "light.tilt_deg=60",
+                                                "light.slant_deg=auto"]), frames)
+    assert found.estimator == "classical" and found.light.slant_deg == pytest.approx(32.0, abs=0.3)
+    _, given = resolve_light(load_config(None, video), frames)
+    assert given.estimator == "given" and not (given.tilt_estimated or given.slant_estimated)
+
+
 @pytest.mark.slow
 def test_light_auto_in_a_run_reports_the_estimate(tmp_path):
     """A video of the fountain (torchfluid synth, lossless frames) read with its camera given

@@ -425,7 +425,7 @@ def estimate_light_learned(frames: torch.Tensor, stage: LearnedStage, tilt: floa
     root = math.sqrt(frames.shape[0])
     spread = (lambda x: float(x.std()) / root) if frames.shape[0] > 1 else (lambda x: 0.0)
     light = Light(found.tilt_deg if tilt is None else float(tilt),
-                  found.slant_deg if slant is None else float(slant))
+                  min(found.slant_deg, 89.0) if slant is None else float(slant))
     return LightEstimate(
         light, tilt is None, slant is None,
         spread(off_axis) if tilt is None else 0.0,

@@ -82,8 +82,9 @@ class LightEstimate:
             given).
         tilt_side: how the side of the tilt was chosen (``given`` or the heights' skewness).
         estimator: ``classical`` (:func:`estimate_light`), ``learned`` (the learned stage's
-            network: :func:`torchfluid.heightfield.learned.estimate_light_learned`), or
-            ``learned (the slant from the mean brightness)`` (with the camera's albedo given).
+            network: :func:`torchfluid.heightfield.learned.estimate_light_learned`),
+            ``learned (the slant from the mean brightness)`` (with the camera's albedo given), or
+            ``given`` (nothing estimated).
     """
 
     light: Light

@@ -15,8 +15,9 @@ Run directory (``runs/<name>/<timestamp>/`` or ``--out``), written by rank 0 onl
 * TensorBoard events: ``loss/*`` (total, shape, scale, light), ``optim/lr``, ``optim/grad_norm``,
   ``speed/samples_per_s``, ``val/rmse_rel/<set>`` (heights under the given light, RMSE after the
   scale-offset fit over the truth's std), ``val/rmse_rel_estimated/<set>`` (under the light
-  head's estimate), ``val/light_error_deg/<set>``, ``val/summary/*``, ``baseline/pentland/<set>``
-  (the classical stage on the same draws, knowing the camera) and the image strips
+  head's estimate, its side by ``crest_side``), ``val/light_error_deg/<set>``, ``val/summary/*``,
+  ``baseline/pentland/<set>`` (the classical stage on the same draws, knowing the camera) and the
+  image strips
   ``frames/val/<set>_<i>`` (input | truth | prediction | error, labelled).
 
 Every batch is a function of the seed, the rank and the step (:mod:`torchfluid.train.data`) and
