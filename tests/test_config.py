@@ -50,6 +50,15 @@ def test_a_section_set_to_auto_keeps_the_keys_that_cannot_be_auto(overrides, til
     assert (light.tilt_deg, light.slant_deg, light.estimator) == (tilt, "auto", estimator)
 
 
+def test_a_section_auto_in_a_base_file_keeps_an_extending_files_keys(tmp_path):
+    (tmp_path / "base.yaml").write_text("light: auto\n")
+    (tmp_path / "top.yaml").write_text("extends: base.yaml\nlight:\n  estimator: learned\n")
+    light = load_config(tmp_path / "top.yaml").light
+    assert (light.tilt_deg, light.slant_deg, light.estimator) == ("auto", "auto", "learned")
+    (tmp_path / "flip.yaml").write_text("extends: top.yaml\nlight:\n  tilt_deg: 30\n")
+    assert load_config(tmp_path / "flip.yaml").light.tilt_deg == 30.0
+
+
 def test_int_accepted_for_float():
     assert load_config(None, ["sph.gravity=9"]).sph.gravity == 9.0
 

@@ -743,8 +743,13 @@ def _yaml_problem(exc: yaml.YAMLError) -> str:
 def _merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
     out = dict(base)
     for key, value in top.items():
-        if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = _merge(out[key], value)
+        below = out.get(key)
+        if isinstance(value, dict) and below == AUTO:
+            below = {SECTION_AUTO: {}}  # "light: auto" extended by "light: {estimator: ...}"
+        if isinstance(value, dict) and isinstance(below, dict):
+            out[key] = _merge(below, value)
+        elif value == AUTO and isinstance(below, dict):
+            out[key] = {SECTION_AUTO: {k: v for k, v in below.items() if k != SECTION_AUTO}}
         else:
             out[key] = value
     return out
