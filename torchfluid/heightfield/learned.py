@@ -271,7 +271,7 @@ def crest_side(
     evidence = frame_skewness(z_mirror) - frame_skewness(z)
     if pooled:
         evidence = evidence.sum().expand_as(evidence)
-    flip = (evidence > 0).to(direction.device)
+    flip = evidence > 0
     return (torch.where(flip[:, None], mirror, direction),
             torch.where(flip[:, None, None, None], z_mirror, z))
 
@@ -422,8 +422,10 @@ def estimate_light_learned(frames: torch.Tensor, stage: LearnedStage, tilt: floa
     found = Light.from_direction(stage.light_estimate[0].tolist())
     axes = torch.rad2deg(0.5 * torch.atan2(each.axis[:, 1], each.axis[:, 0])).double()
     off_axis = torch.remainder(axes - found.tilt_deg + 90.0, 180.0) - 90.0
-    root = math.sqrt(frames.shape[0])
-    spread = (lambda x: float(x.std()) / root) if frames.shape[0] > 1 else (lambda x: 0.0)
+
+    def spread(values: torch.Tensor) -> float:
+        return float(values.std()) / math.sqrt(values.numel()) if values.numel() > 1 else 0.0
+
     light = Light(found.tilt_deg if tilt is None else float(tilt),
                   min(found.slant_deg, 89.0) if slant is None else float(slant))
     return LightEstimate(
