@@ -811,7 +811,10 @@ def _build(cls: type, raw: Any, prefix: str) -> Any:
         if dataclasses.is_dataclass(hints[f.name]):
             values[f.name] = _build(hints[f.name], raw[f.name], key + ".")
         else:
-            values[f.name] = _check_value(key, raw[f.name], hints[f.name], f.metadata)
+            value = raw[f.name]
+            if isinstance(value, dict) and SECTION_AUTO in value:  # "x=auto x.y=1" on a value
+                value = {k: v for k, v in value.items() if k != SECTION_AUTO}
+            values[f.name] = _check_value(key, value, hints[f.name], f.metadata)
     return cls(**values)
 
 

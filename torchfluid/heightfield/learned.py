@@ -361,9 +361,7 @@ class LearnedStage(HeightFieldStage):
                 if getattr(self.network, "light_head", None) is None:
                     raise UserError("heightfield.light_input = 'estimate' needs a network with a "
                                     "light head; this checkpoint has none")
-                # every frame's crests count: on a few frames the skewness is a noisy cue
-                pooled = self.network.estimate_light(windows).pooled().direction()
-                self.light_estimate, z = crest_side(self.network, windows, pooled)
+                self.light_estimate, z = self.estimated_light(windows)
             else:
                 light = torch.tensor(self.light.direction(), dtype=frames.dtype,
                                      device=frames.device).expand(frames.shape[0], 3)
@@ -384,6 +382,13 @@ class LearnedStage(HeightFieldStage):
                 None if shares is None else shares <= OVERBRIGHT_WARN_FRACTION,
             )
         return z
+
+    def estimated_light(self, windows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The network's light for (T, K, H, W) ``windows``, (T, 3): its light head's, pooled over
+        them, on the side :func:`crest_side` chooses from all of them (on a few frames the
+        skewness is a noisy cue); and the network's heights under it (T, 1, H, W)."""
+        pooled = self.network.estimate_light(windows).pooled().direction()
+        return crest_side(self.network, windows, pooled)
 
     def light_estimate_deg(self) -> list[tuple[float, float]] | None:
         """(tilt, slant) in degrees of :attr:`light_estimate` per frame, or None."""
@@ -408,18 +413,15 @@ def estimate_light_learned(frames: torch.Tensor, stage: LearnedStage, tilt: floa
 
     Raises:
         UserError: the stage's network has no light head.
-        ValueError: ``stage`` does not estimate the light (``light_input`` is not ``estimate``).
     """
-    if stage.light_input != "estimate":
-        raise ValueError("the stage must estimate the light (light_input = 'estimate')")
     if getattr(stage.network, "light_head", None) is None:
         raise UserError("light.estimator = 'learned' needs a network with a light head; this "
                         "checkpoint (heightfield.checkpoint) has none")
     with torch.no_grad():
-        stage(frames)
         windows = temporal_windows(frames, int(getattr(stage.network, "frames", 1)))
         each = stage.network.estimate_light(windows)
-    found = Light.from_direction(stage.light_estimate[0].tolist())
+        direction, _ = stage.estimated_light(windows)
+    found = Light.from_direction(direction[0].tolist())
     axes = torch.rad2deg(0.5 * torch.atan2(each.axis[:, 1], each.axis[:, 0])).double()
     off_axis = torch.remainder(axes - found.tilt_deg + 90.0, 180.0) - 90.0
 
