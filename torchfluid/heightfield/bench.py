@@ -84,6 +84,15 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+def _draw(kind: str, resolution: int, frames: int, seed: int,
+          condition: tuple[float, float, bool], device: torch.device) -> list[str]:
+    """The overrides of one rendered draw: a scene under a light ``(tilt, slant, quantize)``."""
+    tilt, slant, quantize = condition
+    return [f"scene.kind={kind}", f"scene.resolution={resolution}", f"scene.frames={frames}",
+            f"scene.seed={seed}", f"light.tilt_deg={tilt}", f"light.slant_deg={slant}",
+            f"scene.shading.quantize={str(quantize).lower()}", f"device={device.type}"]
+
+
 def _light_error(stage, light: Light) -> float | None:
     """Mean angle (degrees) of the stage's light estimate of its last frames to ``light``."""
     estimate = getattr(stage, "light_estimate", None)
@@ -106,16 +115,7 @@ def bench_sfs(quick: bool, device: torch.device) -> dict[str, Any]:
         for condition, (tilt, slant, quantize) in CONDITIONS.items():
             acc: dict[str, dict[str, list]] = {}
             for seed in kind_seeds:
-                base = [
-                    f"scene.kind={kind}",
-                    f"scene.resolution={resolution}",
-                    f"scene.frames={frames_n}",
-                    f"scene.seed={seed}",
-                    f"light.tilt_deg={tilt}",
-                    f"light.slant_deg={slant}",
-                    f"scene.shading.quantize={str(quantize).lower()}",
-                    f"device={device.type}",
-                ]
+                base = _draw(kind, resolution, frames_n, seed, (tilt, slant, quantize), device)
                 scene = build_scene(load_config(None, base))
                 truth = scene.heights(device=device)
                 frames = scene.render(truth)
@@ -203,16 +203,13 @@ def light_sides(kinds: list[tuple[str, tuple[int, ...], int]], resolution: int,
     ``rmse_over_std`` (pooled over the tilts and draws), the mean light error and how many
     estimates were on the light's side (tilt within 90 deg); and ``rmse_over_std_given``, the
     same network told the light. ``overrides``, ``given``: the two stages' settings."""
-    _, slant, _ = CONDITIONS["oblique"]
+    _, slant, quantize = CONDITIONS["oblique"]
     rows = []
     for kind, kind_seeds, frames_n in kinds:
         rmse, rmse_given, std, errors, sided = [], [], [], [], 0
         for tilt in SIDE_TILTS:
             for seed in kind_seeds:
-                base = [f"scene.kind={kind}", f"scene.resolution={resolution}",
-                        f"scene.frames={frames_n}", f"scene.seed={seed}",
-                        f"light.tilt_deg={tilt}", f"light.slant_deg={slant}",
-                        f"device={device.type}"]
+                base = _draw(kind, resolution, frames_n, seed, (tilt, slant, quantize), device)
                 scene = build_scene(load_config(None, base))
                 truth = scene.heights(device=device)
                 frames = scene.render(truth)
