@@ -363,9 +363,9 @@ class LearnedStage(HeightFieldStage):
                                     "light head; this checkpoint has none")
                 self.light_estimate, z = self.estimated_light(windows)
             else:
-                light = torch.tensor(self.light.direction(), dtype=frames.dtype,
-                                     device=frames.device).expand(frames.shape[0], 3)
-                z = self.network.heights(windows, light)
+                directions = torch.tensor(self.light.direction(), dtype=frames.dtype,
+                                          device=frames.device).expand(frames.shape[0], 3)
+                z = self.network.heights(windows, directions)
         if not isinstance(z, torch.Tensor) or z.shape != frames.shape:
             shape = tuple(z.shape) if isinstance(z, torch.Tensor) else type(z).__name__
             raise UserError(
