@@ -148,3 +148,13 @@ def test_another_root_dataclass_and_choices(tmp_path):
         load_config(None, ["device=tpu"], root=TrainConfig)
     with pytest.raises(ConfigError, match="heightfield.light_input = 'guess' is not accepted"):
         load_config(None, ["heightfield.light_input=guess"])
+
+
+def test_scientific_notation_and_text_for_nan_read_as_numbers():
+    cfg = load_config(None, ["video.pixel_size=1e-3", "fluid.spacing=5E-2"])
+    assert cfg.video.pixel_size == 0.001 and cfg.fluid.spacing == 0.05
+    for text in ("nan", "-inf", "Infinity"):
+        with pytest.raises(ConfigError, match=f"fluid.spacing = '{text}' is not a finite number"):
+            load_config(None, [f"fluid.spacing={text}"])
+    with pytest.raises(ConfigError, match="expected a list of integers or null"):
+        load_config(None, ["video.resize=5"])

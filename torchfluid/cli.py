@@ -14,7 +14,6 @@ from pathlib import Path
 
 from torchfluid import __version__
 from torchfluid.errors import UserError, error_line, out_of_memory
-from torchfluid.runtime import configure_messages
 
 
 class _Parser(argparse.ArgumentParser):
@@ -241,6 +240,11 @@ def run(argv: list[str]) -> int:
     if args.command is None:
         parser.print_help()
         return 0
+    for name in ("config", "video", "out", "resume", "json"):
+        if getattr(args, name, None) == "":  # an unset shell variable: not "here", not "none"
+            raise UserError(f"{'--' if name != 'config' else ''}{name} is empty; give a path")
+    from torchfluid.runtime import configure_messages  # torch: inside main's Ctrl-C handling
+
     configure_messages(
         logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
     )
@@ -326,7 +330,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return run(argv)
     except (UserError, OSError, MemoryError, RuntimeError) as exc:
-        if debug or (isinstance(exc, RuntimeError) and not out_of_memory(exc)):
+        bug = isinstance(exc, RuntimeError) and not isinstance(exc, UserError)
+        if debug or (bug and not out_of_memory(exc)):
             raise
         print(f"torchfluid: error: {error_line(exc)}", file=sys.stderr)
         return 2

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -41,6 +42,7 @@ def param(
     le: float | None = None,
     lt: float | None = None,
     length: int | None = None,
+    nonempty: bool = False,
     odd: bool = False,
     ordered: bool = False,
     choices: tuple[str, ...] | None = None,
@@ -52,13 +54,14 @@ def param(
         doc: one line on what the value is.
         ge, gt, le, lt: a numeric range (for a list: of each item).
         length: the number of items of a list value.
+        nonempty: a list value must hold at least one item.
         odd: an integer must be odd.
         ordered: a list's items must rise (``[min, max]``).
         choices: the values a string (or each item of a list of strings) may take.
     """
     meta = {
-        "doc": doc, "ge": ge, "gt": gt, "le": le, "lt": lt, "length": length, "odd": odd,
-        "ordered": ordered, "choices": choices,
+        "doc": doc, "ge": ge, "gt": gt, "le": le, "lt": lt, "length": length,
+        "nonempty": nonempty, "odd": odd, "ordered": ordered, "choices": choices,
     }
     return field(default=default, metadata=meta)
 
@@ -99,7 +102,7 @@ class LightConfig:
 class ShadingConfig:
     """How the synthetic camera sees the height field (Lambertian, after the SFS model)."""
 
-    albedo: float = param(0.8, "Surface albedo: brightness of a surface facing the light.", ge=0.0)
+    albedo: float = param(0.8, "Surface albedo: brightness of a surface facing the light.", gt=0.0)
     ambient: float = param(0.1, "Ambient term added to every pixel.", ge=0.0)
     specular: float = param(0.0, "Weight of a Blinn-Phong specular highlight (0 = none).", ge=0.0)
     shininess: float = param(50.0, "Blinn-Phong exponent of the specular highlight.", gt=0.0)
@@ -679,11 +682,39 @@ def load_config(
         key, sep, text = item.partition("=")
         if not sep or not key.strip():
             raise ConfigError(f"--set expects key=value, got {item!r}")
-        _set_dotted(raw, key.strip(), yaml.safe_load(text) if text.strip() else None)
+        try:
+            value = parse_yaml(text) if text.strip() else None
+        except (yaml.YAMLError, ValueError) as exc:
+            raise ConfigError(f"--set {item!r}: the value is not valid YAML") from exc
+        _set_dotted(raw, key.strip(), value)
     names = {f.name for f in dataclasses.fields(root)}
     if path is not None and "name" not in raw and "name" in names:
         raw["name"] = Path(path).stem
     return _build(root, raw, prefix="")
+
+
+class _Loader(yaml.SafeLoader):
+    """PyYAML's safe loader with YAML 1.2's floats: ``1e-3`` is a number, not a string."""
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
+    list("-+0123456789."),
+)
+
+
+def parse_yaml(text: str) -> Any:
+    """YAML text as Python values (safe types only; ``1e-3`` is a float, as in YAML 1.2).
+
+    >>> parse_yaml("{a: 1e-3, b: [1.5E2, 2], c: 1.0}")
+    {'a': 0.001, 'b': [150.0, 2], 'c': 1.0}
+
+    Raises:
+        yaml.YAMLError: text that is not YAML.
+        ValueError: a value YAML cannot hold (an integer of more than 4,300 digits).
+    """
+    return yaml.load(text, Loader=_Loader)  # noqa: S506 - a SafeLoader subclass
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:
@@ -714,12 +745,18 @@ def _read_yaml_chain(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
     path = path.resolve()
     if path in seen:
         raise ConfigError(f"config 'extends' loops back to {path}")
-    if not path.is_file():
+    if path.is_dir():
+        raise ConfigError(f"config {path} is a folder; give a YAML file")
+    if not path.exists():
         raise ConfigError(f"config file not found: {path}")
+    if not path.is_file():
+        raise ConfigError(f"config {path} is not a regular file; give a YAML file")
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        data = parse_yaml(path.read_text()) or {}
     except yaml.YAMLError as exc:
         raise ConfigError(f"config {path} is not valid YAML: {_yaml_problem(exc)}") from exc
+    except ValueError as exc:
+        raise ConfigError(f"config {path} holds a value YAML cannot read: {exc}") from exc
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"cannot read config {path}: {exc}") from exc
     if not isinstance(data, dict):
@@ -727,7 +764,9 @@ def _read_yaml_chain(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
     parent = data.pop("extends", None)
     if parent is None:
         return data
-    base = _read_yaml_chain(path.parent / str(parent), seen + (path,))
+    if not isinstance(parent, str):
+        raise ConfigError(f"config {path}: extends must name one YAML file, got {parent!r}")
+    base = _read_yaml_chain(path.parent / parent, seen + (path,))
     return _merge(base, data)
 
 
@@ -853,6 +892,8 @@ def _check_value(key: str, value: Any, hint: Any, meta: typing.Mapping[str, Any]
         length = meta.get("length")
         if length is not None and len(value) != length:
             raise ConfigError(f"{key} = {list(value)!r} must have {length} values")
+        if meta.get("nonempty") and not value:
+            raise ConfigError(f"{key} = [] must hold at least one value")
         for i, item in enumerate(value):
             _check_number(f"{key}[{i}]", item, meta)
         if meta.get("ordered") and list(value) != sorted(value):
@@ -871,6 +912,7 @@ def _check_value(key: str, value: Any, hint: Any, meta: typing.Mapping[str, Any]
 
 _TYPE_NAMES = {int: "an integer", float: "a number", bool: "true or false", str: "a string",
                type(None): "null"}
+_PLURAL_NAMES = {int: "integers", float: "numbers", bool: "true/false values", str: "strings"}
 
 
 def _type_name(hint: Any) -> str:
@@ -880,9 +922,19 @@ def _type_name(hint: Any) -> str:
         return " or ".join(_type_name(option) for option in typing.get_args(hint))
     if origin is Literal:
         return " or ".join(repr(v) for v in typing.get_args(hint))
+    if origin is tuple:
+        item = typing.get_args(hint)[0]
+        return f"a list of {_PLURAL_NAMES.get(item, _type_name(item))}"
     if hint in _TYPE_NAMES:
         return _TYPE_NAMES[hint]
     return str(hint).replace("typing.", "").replace("<class '", "").replace("'>", "")
+
+
+def _names_non_finite(value: Any) -> bool:
+    """Whether ``value`` is text naming NaN or infinity (``nan``, ``-inf``: YAML's own spelling
+    is ``.nan``)."""
+    return isinstance(value, str) and value.strip().lower().lstrip("+-") in (
+        "nan", "inf", "infinity")
 
 
 def _coerce(key: str, value: Any, hint: Any) -> Any:
@@ -892,6 +944,8 @@ def _coerce(key: str, value: Any, hint: Any) -> Any:
         options = typing.get_args(hint)
         if value is None and type(None) in options:
             return None
+        if float in options and _names_non_finite(value):
+            raise ConfigError(f"{key} = {value!r} is not a finite number")
         for option in options:
             if option is type(None):
                 continue
@@ -907,9 +961,12 @@ def _coerce(key: str, value: Any, hint: Any) -> Any:
     if origin is tuple:
         item = typing.get_args(hint)[0]
         if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{key} = {value!r} has the wrong type; expected a list of {item}")
+            raise ConfigError(
+                f"{key} = {value!r} has the wrong type; expected {_type_name(hint)}")
         return tuple(_coerce(f"{key}[{i}]", v, item) for i, v in enumerate(value))
     if hint is float:
+        if _names_non_finite(value):
+            raise ConfigError(f"{key} = {value!r} is not a finite number")
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{key} = {value!r} has the wrong type; expected a number")
         return float(value)

@@ -66,9 +66,11 @@ class RunLogger:
                     self._writer.add_scalar(f"{group}/{name}", value, step)
 
     def image(self, name: str, image: Tensor, step: int) -> None:
-        """``frames/<name>``: a (C, H, W) image in [0, 1]."""
+        """``frames/<name>``: a (C, H, W) image in [0, 1] (NaN pixels, of a corrupt input frame,
+        black)."""
         if self._writer is not None:
-            self._writer.add_image(f"frames/{name}", image.detach().clamp(0, 1).cpu(), step)
+            image = torch.nan_to_num(image.detach(), nan=0.0).clamp(0, 1).cpu()
+            self._writer.add_image(f"frames/{name}", image, step)
 
     def points(self, name: str, positions: Tensor, step: int, colors: Tensor | None = None) -> None:
         """``particles/<name>``: an (N, 3) point cloud; colours (N, 3) uint8, default by height."""

@@ -35,7 +35,14 @@ from torchfluid.config import Config
 from torchfluid.errors import ConfigError
 from torchfluid.grid import sample_grid
 from torchfluid.guidance.flow import FlowField, deadbeat_flow, flow_acceleration
-from torchfluid.guidance.fluid import FluidBlock, block_from_config, make_solver, settle
+from torchfluid.guidance.fluid import (
+    FluidBlock,
+    block_from_config,
+    check_spacing,
+    coarsest_spacing,
+    make_solver,
+    settle,
+)
 from torchfluid.guidance.forces import GuidanceForces, GuidanceWeights, guidance_acceleration
 from torchfluid.guidance.schedule import FrameSchedule, steps_within
 from torchfluid.guidance.sizing import choose_size
@@ -568,7 +575,11 @@ class Reconstructor:
                 extent_x, extent_y, choice.spacing, choice.depth,
                 cfg.fluid.rest_level, cfg.sph.smoothing_ratio, cfg.sph.periodic,
                 keep_depth=not cfg.sph.periodic and cfg.fluid.depth != "auto",
+                max_spacing=(coarsest_spacing(extent_x, extent_y, cfg.sph)
+                             if cfg.fluid.spacing == "auto" else None),
             )
+            if cfg.fluid.spacing != "auto":
+                check_spacing(block, cfg)
             sizing = (
                 f"{choice.reason} -> tiled: spacing {block.spacing:.4g} m, depth "
                 f"{block.depth:.4g} m, {block.particle_count()} particles"

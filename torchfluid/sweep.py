@@ -41,7 +41,7 @@ from typing import Any
 
 import yaml
 
-from torchfluid.config import Config, load_config
+from torchfluid.config import Config, load_config, parse_yaml
 from torchfluid.errors import ConfigError, UserError
 from torchfluid.points import (
     EngineOptions,
@@ -133,8 +133,8 @@ def parse_grid_axis(spec: str) -> GridAxis:
     if not texts or any(not t for t in texts):
         raise UserError(f"--grid {spec!r}: every value must be non-empty (key=v1,v2,...)")
     try:
-        values = tuple(yaml.safe_load(t) for t in texts)
-    except yaml.YAMLError as exc:
+        values = tuple(parse_yaml(t) for t in texts)
+    except (yaml.YAMLError, ValueError) as exc:
         raise UserError(f"--grid {spec!r}: a value is not valid YAML") from exc
     return GridAxis(key, texts, values)
 

@@ -5,8 +5,9 @@ import math
 import pytest
 import torch
 
-from torchfluid.config import FluidConfig
-from torchfluid.guidance.fluid import FluidBlock
+from torchfluid.config import FluidConfig, SPHConfig, load_config
+from torchfluid.errors import ConfigError
+from torchfluid.guidance.fluid import FluidBlock, block_from_config, coarsest_spacing, make_solver
 from torchfluid.guidance.sizing import choose_size, wavelength_range
 
 PIXEL = 1 / 128
@@ -98,3 +99,20 @@ def test_a_walled_tank_rounds_towards_the_finer_tiling(asked, expected):
     b = FluidBlock.fit(0.6, 0.6, asked, 0.18, 0.0, 2.0, False, keep_depth=True)
     assert b.spacing == pytest.approx(expected)
     assert b.depth == pytest.approx(0.18)
+
+
+def test_a_small_open_water_patch_gets_a_spacing_its_searches_can_wrap():
+    """A 0.25 m patch (32 px at 1/128 m) sized at the coarsest spacing bound: auto sizing takes
+    the coarsest spacing whose h + skin fits three times across, and the solver builds; a spacing
+    given that coarse is a ConfigError naming the largest accepted."""
+    sph = SPHConfig()
+    coarsest = coarsest_spacing(0.25, 0.25, sph)
+    block = FluidBlock.fit(0.25, 0.25, 0.1, 0.2, 0.0, sph.smoothing_ratio, True,
+                           max_spacing=coarsest)
+    assert block.spacing <= coarsest < FluidBlock.fit(
+        0.25, 0.25, 0.1, 0.2, 0.0, sph.smoothing_ratio, True).spacing
+    make_solver(block, load_config(None), torch.device("cpu"))
+    assert coarsest_spacing(0.25, 0.25, SPHConfig(periodic=False)) is None
+    cfg = load_config(None, ["fluid.spacing=0.1", "fluid.depth=0.2"])
+    with pytest.raises(ConfigError, match=f"use fluid.spacing <= {coarsest:.3g} m"):
+        block_from_config(cfg, 0.25, 0.25)

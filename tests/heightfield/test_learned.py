@@ -88,6 +88,10 @@ def _bad_checkpoints(tmp_path):
     torch.save({"weights": {}}, tmp_path / "keys.pt")
     out["keys"] = (tmp_path / "keys.pt", "expected a dict with keys arch, arch_kwargs")
     out["missing"] = (tmp_path / "none.pt", "learned-stage checkpoint not found")
+    state = {k: torch.full_like(v, float("nan")) for k, v in good["state_dict"].items()}
+    torch.save({**good, "state_dict": state}, tmp_path / "nan.pt")
+    out["non-finite"] = (tmp_path / "nan.pt", "hold NaN or inf (first: net.0.weight): the "
+                         "training that wrote it diverged")
     return out
 
 

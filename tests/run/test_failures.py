@@ -100,6 +100,10 @@ def _truncated(path: Path, tmp: Path) -> Path:
 #: commands it applies to: both by default])
 BAD_INPUTS = {
     "missing video": (lambda d: ["--video", str(d / "none.mp4")], "video path not found"),
+    "a pipe as video": (
+        lambda d: ["--video", str(_fifo(d / "pipe.mp4"))], "is neither a file nor a folder"),
+    "empty --video": (lambda d: ["--video", ""], "--video is empty; give a path"),
+    "empty --out": (lambda d: ["--out", ""], "--out is empty; give a path"),
     "empty video file": (
         lambda d: ["--video", str(_touch(d / "empty.mp4"))], "cannot be opened"),
     "random bytes": (
@@ -126,6 +130,12 @@ BAD_INPUTS = {
     "frames of 1x1 pixels": (
         lambda d: ["--video", str(_images(d / "dots", [(1, 1)] * 3))], "are too small"),
     "fluid.spacing NaN": (lambda d: ["--set", "fluid.spacing=.nan"], "not a finite number"),
+    "fluid.spacing nan as text": (
+        lambda d: ["--set", "fluid.spacing=nan"], "'nan' is not a finite number"),
+    "albedo 0": (lambda d: ["--set", "scene.shading.albedo=0"], "must be > 0.0"),
+    "spacing too coarse for the patch": (
+        lambda d: ["--set", "fluid.spacing=0.5"], "is too coarse for the 1 x 1 m open-water patch",
+        ("reconstruct",)),
     "light.tilt_deg NaN": (lambda d: ["--set", "light.tilt_deg=.nan"], "not a finite number"),
     "even kernel": (lambda d: ["--set", "two_scale.kernel_size=4"], "must be odd"),
     "colour of two values": (
@@ -173,6 +183,11 @@ def _mkdir(path: Path) -> Path:
     return path
 
 
+def _fifo(path: Path) -> Path:
+    os.mkfifo(path)
+    return path
+
+
 def _files(root: Path) -> set[str]:
     return {str(p.relative_to(root)) for p in root.rglob("*")}
 
@@ -198,6 +213,38 @@ def test_a_bad_input_is_one_line_exit_2_and_leaves_nothing(case, command, tmp_pa
     assert len(err) == 1 and message in err[0] and err[0].startswith("torchfluid: error: "), err
     assert "Traceback" not in err[0]
     assert _files(tmp_path) == before  # nothing was written
+
+
+def test_a_divergence_is_one_line_exit_2(tmp_path, monkeypatch, capsys):
+    def diverge(*args, **kwargs):
+        from torchfluid.errors import SimulationDiverged
+
+        raise SimulationDiverged("SPH diverged at step 7: reduce sph.dt_max")
+
+    monkeypatch.setattr(pipeline.Reconstructor, "advance_frame", diverge)
+    code = main(["-q", "reconstruct", str(GENTLE), "--out", str(tmp_path / "run"), "--set",
+                 *TINY])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and err == ["torchfluid: error: SPH diverged at step 7: reduce sph.dt_max"]
+
+
+def test_a_failed_run_leaves_a_folder_that_existed_as_it_was(tmp_path, capsys):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "notes.txt").write_text("kept")
+    code = main(["reconstruct", str(GENTLE), "--out", str(out), "--set", *TINY[:2],
+                 "fluid.spacing=0.5"])
+    assert code == 2 and "too coarse" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
+
+
+def test_synth_does_not_write_into_a_run_directory(tmp_path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "metrics.json").write_text("{}")
+    assert main(["synth", str(GENTLE), "--out", str(run), "--set", *TINY[:2]]) == 2
+    assert "holds a run (metrics.json, checkpoints/)" in capsys.readouterr().err
+    assert sorted(p.name for p in run.iterdir()) == ["metrics.json"]
 
 
 @pytest.mark.slow

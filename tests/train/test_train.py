@@ -59,6 +59,21 @@ def test_train_config_errors(tmp_path, capsys):
     assert main(["train", str(TINY), "--set", "model.frames=2"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "model.frames = 2 must be odd" in err[0]
+    for empty in ("model.widths", "data.sizes", "data.families"):
+        with pytest.raises(ConfigError, match=f"{empty} = \\[\\] must hold at least one value"):
+            load_train_config(TINY, [f"{empty}=[]"])
+
+
+def test_a_diverging_training_stops_with_one_line_and_keeps_finite_weights(tmp_path, capsys):
+    """A learning rate that throws the weights to infinity: the run fails at the first step
+    whose gradients are not finite, before the optimizer spoils the weights."""
+    run = tmp_path / "run"
+    assert main(["-q", "train", str(TINY), "--out", str(run), "--set", "optim.lr=1000"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "training diverged at step" in err[0], err
+    assert "lower optim.lr (now 1000)" in err[0]
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert metrics["status"] == "failed" and "training diverged" in metrics["error"]
 
 
 def test_resume_with_another_config_is_refused(tmp_path):

@@ -8,11 +8,11 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from torchfluid.config import Config, GuidanceConfig
+from torchfluid.config import Config, GuidanceConfig, SPHConfig
 from torchfluid.errors import ConfigError
 from torchfluid.guidance.schedule import steps_within
-from torchfluid.sph.neighbors import Box
-from torchfluid.sph.solver import ExternalAcceleration, StepCache, WCSPHSolver
+from torchfluid.sph.neighbors import Box, min_periodic_length
+from torchfluid.sph.solver import SKIN_RANGE, ExternalAcceleration, StepCache, WCSPHSolver
 from torchfluid.sph.solvers import make_solver as make_sph_solver
 from torchfluid.sph.state import FluidState, lattice_block
 from torchfluid.surface import SURFACE_LEVEL, surface_height
@@ -62,8 +62,10 @@ class FluidBlock:
         smoothing_ratio: float,
         periodic: bool,
         keep_depth: bool = False,
+        max_spacing: float | None = None,
     ) -> FluidBlock:
-        """The block nearest to the requested spacing and depth that tiles the patch.
+        """The block nearest to the requested spacing and depth that tiles the patch, no
+        coarser than ``max_spacing`` (when given).
 
         With ``keep_depth`` the spacing is the coarsest one no coarser than the request (down
         to half of it) that tiles the depth as well, to 1 %: a tank of known water depth is
@@ -91,6 +93,8 @@ class FluidBlock:
                 n = min(fine_enough)
             elif tiling:
                 n = max(tiling)
+        if max_spacing is not None:
+            n = max(n, math.ceil(side / max_spacing - 1e-9))
         s = side / n
         layers = max(2, round(depth / s))
         if layers * s > 10 * max(extent_x, extent_y):
@@ -233,19 +237,48 @@ def settle_with_cache(
     return state, cache
 
 
+def coarsest_spacing(extent_x: float, extent_y: float, sph: SPHConfig) -> float | None:
+    """The coarsest fluid spacing whose neighbour searches can wrap an open-water (periodic)
+    patch: three grid cells of the widest search radius, h plus the larger of ``sph.skin`` and
+    the top of the auto skin's range, across its shorter side; None for a tank (no wrap).
+
+    >>> round(coarsest_spacing(1.0, 1.0, SPHConfig()), 4)  # h = 2 spacings, skin up to 0.3 h
+    0.1282
+    """
+    if not sph.periodic:
+        return None
+    skin = max(SKIN_RANGE[1], 0.0 if sph.skin == "auto" else float(sph.skin))
+    return min(extent_x, extent_y) / min_periodic_length(sph.smoothing_ratio * (1.0 + skin))
+
+
 def block_from_config(cfg: Config, extent_x: float, extent_y: float) -> FluidBlock:
     """The fluid block of ``cfg.fluid`` (spacing and depth in metres) under an
-    ``extent_x x extent_y`` patch."""
+    ``extent_x x extent_y`` patch; ConfigError where the spacing is too coarse for it."""
     f = cfg.fluid
     if f.spacing == "auto" or f.depth == "auto":
         raise ConfigError(
             "fluid.spacing and fluid.depth must be metres here; 'auto' is sized from an input "
             "(torchfluid.pipeline.Reconstructor.for_input)"
         )
-    return FluidBlock.fit(
+    block = FluidBlock.fit(
         extent_x, extent_y, float(f.spacing), float(f.depth), f.rest_level,
         cfg.sph.smoothing_ratio, cfg.sph.periodic,
     )
+    check_spacing(block, cfg)
+    return block
+
+
+def check_spacing(block: FluidBlock, cfg: Config) -> None:
+    """ConfigError where the block of a given ``fluid.spacing`` is coarser than
+    :func:`coarsest_spacing` (auto sizing stays within it)."""
+    coarsest = coarsest_spacing(block.extent_x, block.extent_y, cfg.sph)
+    if coarsest is not None and block.spacing > coarsest * (1 + 1e-9):
+        raise ConfigError(
+            f"fluid.spacing = {cfg.fluid.spacing:g} m is too coarse for the "
+            f"{block.extent_x:.3g} x {block.extent_y:.3g} m open-water patch: its neighbour "
+            f"searches must fit three times across it; use fluid.spacing <= {coarsest:.3g} m, "
+            "or larger frames"
+        )
 
 
 def make_solver(block: FluidBlock, cfg: Config, device: torch.device) -> WCSPHSolver:

@@ -179,8 +179,10 @@ def read_learned_checkpoint(
     try:
         ckpt = torch.load(p, map_location=device, weights_only=True)
     except Exception as exc:  # noqa: BLE001 (any unpickling failure is a bad file)
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise UserError(f"{p} is not a loadable checkpoint: {first}") from exc
+        raise UserError(
+            f"{p} is not a loadable checkpoint: expected a torch.save file of a "
+            f"{CHECKPOINT_FORMAT} dict (torchfluid train writes one, learned.pt)"
+        ) from exc
     need = ("arch", "arch_kwargs", "state_dict")
     if not isinstance(ckpt, dict) or any(k not in ckpt for k in need):
         raise UserError(
@@ -210,6 +212,13 @@ def read_learned_checkpoint(
     except (TypeError, ValueError, RuntimeError) as exc:
         first = str(exc).strip().splitlines()[0]
         raise UserError(f"{p}: weights do not fit architecture {arch!r}: {first}") from exc
+    broken = [name for name, t in model.state_dict().items()
+              if t.is_floating_point() and not bool(torch.isfinite(t).all())]
+    if broken:
+        raise UserError(
+            f"{p}: {len(broken)} weight tensor(s) hold NaN or inf (first: {broken[0]}): the "
+            "training that wrote it diverged; train again with a lower optim.lr"
+        )
     trained_on = ckpt.get("trained_on") or {}
     if not isinstance(trained_on, dict):
         trained_on = {}

@@ -183,11 +183,16 @@ class VideoSource:
         p = self.path
         if not p.exists():
             raise VideoError(f"video path not found: {p}")
+        if not p.is_dir() and not p.is_file():
+            raise VideoError(f"{p} is neither a file nor a folder (a pipe, socket or device); "
+                             "give a video file, a folder of images or one image")
         total: int | None
         if p.is_dir():
             self.kind = "images"
+            # hidden files (macOS's ._NAME resource forks among them) are no frames
             self._images = sorted(
-                (f for f in p.iterdir() if f.is_file() and f.suffix.lower() in IMAGE_EXTENSIONS),
+                (f for f in p.iterdir() if f.is_file() and not f.name.startswith(".")
+                 and f.suffix.lower() in IMAGE_EXTENSIONS),
                 key=lambda f: natural_key(f.name),
             )
             if not self._images:

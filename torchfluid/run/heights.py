@@ -128,7 +128,7 @@ def _run_heights(
     warnings = [*fields_pass.warnings, *light_warnings(light)]
     for warning in warnings:
         log.warning(warning)
-    with RunDirectory.create(cfg, out, _holds_heights) as directory:
+    with RunDirectory.create(cfg, out, _holds_heights, resumable=False) as directory:
         rows: list[dict[str, Any]] = []
         try:
             seconds = _write_heights(

@@ -577,6 +577,10 @@ def _reconstruct(
         torch.set_num_threads(choice.threads)
         log.info("%d CPU thread%s (%s)", choice.threads, "" if choice.threads == 1 else "s",
                  choice.reason)
+        if device.type == "cpu" and choice.threads > choice.cores:
+            log.warning("%d CPU threads on %d cores: each waits for the others (docs/BENCHMARKS.md "
+                        "'Threads'); --threads %d or fewer is faster", choice.threads,
+                        choice.cores, choice.cores)
         for warning in plan.warnings:
             log.warning(warning)
         if checkpoint is not None:

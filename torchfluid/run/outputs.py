@@ -46,8 +46,9 @@ class RenderFrames:
         return self.folder / f"{frame:05d}.png"
 
     def write(self, frame: int, image: Tensor) -> None:
-        """Save the (3, H, W) image in [0, 1] of video frame ``frame``."""
-        rgb = (image.permute(1, 2, 0).numpy() * 255.0).round().astype(np.uint8)
+        """Save the (3, H, W) image in [0, 1] of video frame ``frame`` (NaN pixels black)."""
+        rgb = (image.nan_to_num(nan=0.0).permute(1, 2, 0).numpy() * 255.0).round()
+        rgb = rgb.clip(0, 255).astype(np.uint8)
         with atomic_path(self.path(frame)) as tmp:
             if not cv2.imwrite(str(tmp), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
                 raise OSError(f"cannot write {tmp}")

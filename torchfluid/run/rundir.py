@@ -93,19 +93,25 @@ class RunDirectory:
     Attributes:
         path: the directory.
         created: the folder this run created for it (``path`` or an ancestor), or None.
+        found: the names ``path`` held before a run was created in it (an existing, empty or
+            run-less folder), or None.
     """
 
-    def __init__(self, path: Path, created: Path | None) -> None:
+    def __init__(self, path: Path, created: Path | None,
+                 found: frozenset[str] | None = None) -> None:
         self.path = path
         self.created = created
+        self.found = found
         self._lock_fd: int | None = None
 
     @classmethod
-    def create(cls, cfg: Any, out: str | Path | None, holds_run) -> RunDirectory:
+    def create(
+        cls, cfg: Any, out: str | Path | None, holds_run, resumable: bool = True
+    ) -> RunDirectory:
         """A new run directory ``out`` (default :func:`default_run_dir`) with its config.yaml.
 
         ``holds_run(path)`` says whether a directory holds a run already: then this is an error
-        (resume it, or choose another).
+        (resume it where the command can, ``resumable``, or choose another).
 
         Raises:
             UserError: ``out`` is a file, holds a run, or is locked by another run.
@@ -117,16 +123,15 @@ class RunDirectory:
         created = _highest_missing(path)
         try:
             path.mkdir(parents=True, exist_ok=True)
+            found = None if created is not None else frozenset(os.listdir(path))
         except OSError as exc:
             raise UserError(f"cannot create the run directory {path}: {exc.strerror}") from None
-        run = cls(path, created)
+        run = cls(path, created, found)
         try:
             run._lock()
             if holds_run(path):
-                raise UserError(
-                    f"{path} already holds a run; continue it with --resume {path} or choose "
-                    "another --out"
-                )
+                cure = f"continue it with --resume {path} or choose" if resumable else "choose"
+                raise UserError(f"{path} already holds a run; {cure} another --out")
             write_text(path / "config.yaml", dump_yaml(cfg))
         except BaseException:
             run.discard()
@@ -183,12 +188,20 @@ class RunDirectory:
         (self.path / RESERVE_FILE).unlink(missing_ok=True)
 
     def discard(self) -> None:
-        """Remove what this run created (nothing when it opened an existing directory), and
-        release the lock."""
+        """Remove what this run created (in a folder that existed, what it added; nothing when
+        it resumed a run), and release the lock."""
         self.close()
         if self.created is not None:
             shutil.rmtree(self.created, ignore_errors=True)
             self.created = None
+        elif self.found is not None:
+            for name in set(os.listdir(self.path)) - self.found:
+                target = self.path / name
+                if target.is_dir() and not target.is_symlink():
+                    shutil.rmtree(target, ignore_errors=True)
+                else:
+                    target.unlink(missing_ok=True)
+            self.found = None
 
     def close(self) -> None:
         """Release the held-back space and the lock (the lock file goes with it)."""

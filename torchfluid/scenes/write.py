@@ -51,6 +51,9 @@ def write_scene(cfg: Config, out_dir: str | Path, progress: bool = True) -> Path
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise UserError(f"output path {out} exists and is not a directory")
+    if (out / "metrics.json").exists() or (out / "checkpoints").is_dir():
+        raise UserError(f"{out} holds a run (metrics.json, checkpoints/); synth writes a scene's "
+                        "video and ground truth into a folder of its own: choose another --out")
     out.mkdir(parents=True, exist_ok=True)
     write_text(out / "config.yaml", dump_yaml(cfg))
     frames_tmp = (

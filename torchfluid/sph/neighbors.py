@@ -56,6 +56,7 @@ __all__ = [
     "NeighborList",
     "NeighborListOverflow",
     "brute_force_pairs",
+    "min_periodic_length",
     "build_neighbor_list",
     "fused_build_stage_times",
     "minimum_image",
@@ -135,6 +136,16 @@ class Box:
             torch.tensor(length, device=device, dtype=dtype),
             torch.tensor(inv, device=device, dtype=dtype),
         )
+
+
+def min_periodic_length(radius: float) -> float:
+    """The shortest periodic axis a search of ``radius`` can wrap: three grid cells, each a
+    little wider than the radius.
+
+    >>> min_periodic_length(0.1) > 0.3
+    True
+    """
+    return 3.0 * radius * (1.0 + _CELL_SLACK)
 
 
 def minimum_image(dx: Tensor, box: Box | None) -> Tensor:
@@ -241,7 +252,7 @@ def _make_grid(points: Sequence[Tensor], radius: float, box: Box | None) -> _Gri
             assert box is not None
             length = box.hi[k] - box.lo[k]
             count = int(math.floor(length / cell_min))
-            if count < 3:
+            if count < 3:  # within float rounding of length < min_periodic_length(radius)
                 raise ValueError(
                     f"periodic axis {k} has length {length:g}, shorter than 3 search radii "
                     f"(radius {radius:g}); enlarge the box or disable periodicity on that axis"

@@ -33,7 +33,8 @@ class ModelConfig:
     arch: str = param("sfs_unet", "Registered architecture (heightfield.learned.ARCHITECTURES).",
                       choices=("sfs_unet",))
     widths: tuple[int, ...] = param(
-        (12, 24, 48), "Channels per U-Net level (level 0 at half resolution).", ge=1
+        (12, 24, 48), "Channels per U-Net level (level 0 at half resolution).", ge=1,
+        nonempty=True,
     )
     frames: int = param(1, "Consecutive frames seen at once (odd; 1 = single-frame).", ge=1,
                         odd=True)
@@ -51,12 +52,13 @@ class DataConfig:
     under randomized lights and cameras (:mod:`torchfluid.train.data`)."""
 
     families: tuple[str, ...] = param(TRAIN_FAMILIES, "Wave families trained on.",
-                                      choices=FAMILIES)
+                                      choices=FAMILIES, nonempty=True)
     batch_size: int = param(16, "Samples per step and process.", ge=1)
     views: int = param(2, "Renders of each drawn surface (other light and camera) per batch.",
                        ge=1)
     sizes: tuple[int, ...] = param(
-        (48, 64, 96), "Image sides drawn per step (height and width separately), pixels.", ge=16
+        (48, 64, 96), "Image sides drawn per step (height and width separately), pixels.", ge=16,
+        nonempty=True,
     )
     wavelength_px: tuple[float, ...] = param(
         WAVELENGTH_PX, "[min, max] peak wavelength, pixels (log-uniform).", length=2, gt=0.0,

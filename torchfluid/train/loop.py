@@ -428,8 +428,15 @@ class _Trainer:
         head_ids = {id(p) for p in head.parameters()} if head is not None else set()
         body = [p for p in self.net.parameters() if id(p) not in head_ids]
         norm = torch.nn.utils.clip_grad_norm_(body, clip)
+        norms = [float(norm)]
         if head is not None:
-            torch.nn.utils.clip_grad_norm_(head.parameters(), clip)
+            norms.append(float(torch.nn.utils.clip_grad_norm_(head.parameters(), clip)))
+        # the gradients are every rank's sum: all ranks stop at the same step, weights unspoilt
+        if not all(math.isfinite(n) for n in norms):
+            raise UserError(
+                f"training diverged at step {step}: the loss is {float(loss.detach()):.3g} and "
+                f"its gradients are not finite; lower optim.lr (now {lr_at(step, cfg):g})"
+            )
         self.opt.step()
         return {"total": float(loss.detach()), "shape": float(shape.detach().mean()),
                 "scale": float(scale.detach().mean()),
@@ -616,35 +623,37 @@ def _run(trainer: _Trainer, progress: bool, stop_after: int | None) -> tuple[str
     every = cfg.validation.every
     status = "complete"
     window: list[float] = []
-    with StopRequest() as stop:
-        while state.step < cfg.optim.steps:
-            t0 = time.perf_counter()
-            losses = trainer.train_step(state.step)
-            dt = time.perf_counter() - t0
-            state.seconds += dt
-            state.step += 1
-            window = [*window[-19:], dt]
-            rate = cfg.data.batch_size * procs.world / (sum(window) / len(window))
-            if procs.main and (state.step % cfg.output.log_every == 0 or state.step == 1):
-                trainer.log_step(state.step, losses, rate)
-            bar.update(1)
-            bar.set_postfix(loss=f"{losses['total']:.3f}", samples_s=f"{rate:.0f}")
-            done = state.step >= cfg.optim.steps
-            if procs.main and ((every and state.step % every == 0) or done):
-                state.history.append(trainer.validation())
-                bar.set_postfix(loss=f"{losses['total']:.3f}",
-                                val=f"{state.history[-1]['rmse_rel_mean']:.3f}")
-            ck = cfg.output.checkpoint_every
-            if procs.main and not done and ck and state.step % ck == 0:
-                trainer.write("in_progress")
-            if _any(stop.requested, procs):
-                status = "interrupted"
-                break
-            if stop_after is not None and state.step >= stop_after and not done:
-                status = "stopped"
-                break
-        signum = stop.signum or signal.SIGINT
-    bar.close()
+    try:
+        with StopRequest() as stop:
+            while state.step < cfg.optim.steps:
+                t0 = time.perf_counter()
+                losses = trainer.train_step(state.step)
+                dt = time.perf_counter() - t0
+                state.seconds += dt
+                state.step += 1
+                window = [*window[-19:], dt]
+                rate = cfg.data.batch_size * procs.world / (sum(window) / len(window))
+                if procs.main and (state.step % cfg.output.log_every == 0 or state.step == 1):
+                    trainer.log_step(state.step, losses, rate)
+                bar.update(1)
+                bar.set_postfix(loss=f"{losses['total']:.3f}", samples_s=f"{rate:.0f}")
+                done = state.step >= cfg.optim.steps
+                if procs.main and ((every and state.step % every == 0) or done):
+                    state.history.append(trainer.validation())
+                    bar.set_postfix(loss=f"{losses['total']:.3f}",
+                                    val=f"{state.history[-1]['rmse_rel_mean']:.3f}")
+                ck = cfg.output.checkpoint_every
+                if procs.main and not done and ck and state.step % ck == 0:
+                    trainer.write("in_progress")
+                if _any(stop.requested, procs):
+                    status = "interrupted"
+                    break
+                if stop_after is not None and state.step >= stop_after and not done:
+                    status = "stopped"
+                    break
+            signum = stop.signum or signal.SIGINT
+    finally:
+        bar.close()  # before an error's line
     if procs.main:
         trainer.write(status)
     return status, signum
