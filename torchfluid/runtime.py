@@ -291,7 +291,11 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     A crash or kill mid-write leaves the previous file (or none), never a half-written one.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except FileExistsError as exc:  # a file stands where a folder of the path should be
+        raise NotADirectoryError(exc.errno, "Not a directory (a file is in the way)",
+                                 exc.filename) from None
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)

@@ -133,6 +133,11 @@ BAD_INPUTS = {
     "fluid.spacing nan as text": (
         lambda d: ["--set", "fluid.spacing=nan"], "'nan' is not a finite number"),
     "albedo 0": (lambda d: ["--set", "scene.shading.albedo=0"], "must be > 0.0"),
+    "a fault past the last frame": (
+        lambda d: ["--set", "scene.faults.black_frames=[99]"], "names frames past the scene's 3"),
+    "dt_min above dt_max": (
+        lambda d: ["--set", "sph.dt_min=1", "sph.dt_max=0.1"], "is above sph.dt_max = 0.1 s",
+        ("reconstruct",)),
     "spacing too coarse for the patch": (
         lambda d: ["--set", "fluid.spacing=0.5"], "is too coarse for the 1 x 1 m open-water patch",
         ("reconstruct",)),

@@ -137,6 +137,11 @@ class Scene(ABC):
         self.shading = shading
         self.seed = int(seed)
         self.faults = faults
+        for name in ("black_frames", "saturated_frames", "dropped_frames"):
+            late = [k for k in getattr(faults, name, ()) if k >= self.frames]
+            if late:
+                raise ConfigError(f"scene.faults.{name} = {late} names frames past the scene's "
+                                  f"{self.frames} (scene.frames; frames count from 0)")
 
     @property
     def pixel_size(self) -> float:

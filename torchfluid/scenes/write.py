@@ -92,6 +92,7 @@ def write_scene(cfg: Config, out_dir: str | Path, progress: bool = True) -> Path
             final = out / "frames"
             if final.exists():
                 shutil.rmtree(final)
+            frames_tmp.chmod(0o755)  # mkdtemp makes 0700; the frames are an ordinary folder
             frames_tmp.rename(final)
             frames_tmp = None
     finally:

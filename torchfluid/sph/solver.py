@@ -51,7 +51,7 @@ import torch
 from torch import Tensor
 
 from torchfluid.config import SPHConfig
-from torchfluid.errors import SimulationDiverged
+from torchfluid.errors import ConfigError, SimulationDiverged
 from torchfluid.sph._compile import maybe_compile
 from torchfluid.sph.boundary import boundary_volumes, box_boundary_particles
 from torchfluid.sph.kernels import cubic_spline, cubic_spline_and_grad_factor
@@ -504,6 +504,9 @@ class WCSPHSolver:
         self.rest_density = cfg.rest_density
         self.mass = cfg.rest_density * self.spacing**dim
         self.gamma = cfg.gamma
+        if cfg.dt_min > cfg.dt_max:
+            raise ConfigError(f"sph.dt_min = {cfg.dt_min:g} s is above sph.dt_max = "
+                              f"{cfg.dt_max:g} s; the adaptive step lies between them")
         height = fluid_height if fluid_height is not None else self.hi[-1] - self.lo[-1]
         self.sound_speed = sound_speed(cfg, height)
         self.stiffness = cfg.rest_density * self.sound_speed**2 / cfg.gamma
