@@ -8,8 +8,11 @@ clouds, ``run/<name>`` text, and the HPARAMS plugin's records once at the end
 
 from __future__ import annotations
 
+import functools
 import math
+import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +35,36 @@ def _wait_past_event_files(run_dir: Path) -> None:
         time.sleep(max(0.0, max(stamps) + 1 - time.time()))
 
 
+#: The class of TensorBoard's thread that writes the event file.
+_EVENT_WRITER_THREAD = "_AsyncWriterThread"
+_thread_hook = threading.excepthook
+
+
+def _quiet_event_writer(args: threading.ExceptHookArgs) -> None:
+    """``threading.excepthook``: TensorBoard's writer thread keeps a failed write (a full disk)
+    for the writer's next call and then re-raises it, which would print a traceback; the run
+    reports the error at that call, in one line."""
+    if type(args.thread).__name__ == _EVENT_WRITER_THREAD and isinstance(args.exc_value, OSError):
+        return
+    _thread_hook(args)
+
+
+def _names_event_file(method: Callable[..., Any]) -> Callable[..., Any]:
+    """A logger method whose file system errors name the run's event file."""
+
+    @functools.wraps(method)
+    def logged(self: RunLogger, *args: Any, **kwargs: Any) -> Any:
+        try:
+            return method(self, *args, **kwargs)
+        except OSError as exc:
+            if exc.filename is not None:
+                raise
+            where = str(self.run_dir / "events.out.tfevents.*")
+            raise OSError(exc.errno, exc.strerror or str(exc), where) from None
+
+    return logged
+
+
 class RunLogger:
     """A thin wrapper of ``SummaryWriter`` that keeps the tag scheme in one place.
 
@@ -46,14 +79,17 @@ class RunLogger:
 
     def __init__(self, run_dir: str | Path, enabled: bool = True, purge_step: int | None = None):
         self.enabled = enabled
+        self.run_dir = Path(run_dir)
         self._writer = None
         if enabled:
+            threading.excepthook = _quiet_event_writer
             from torch.utils.tensorboard import SummaryWriter
 
             if purge_step is not None:
                 _wait_past_event_files(Path(run_dir))
             self._writer = SummaryWriter(log_dir=str(run_dir), purge_step=purge_step)
 
+    @_names_event_file
     def scalars(self, group: str, values: dict[str, Any], step: int) -> None:
         """``group/<name>`` for every finite number in ``values`` (None and NaN are skipped)."""
         if self._writer is None:
@@ -65,6 +101,7 @@ class RunLogger:
                 if math.isfinite(value):
                     self._writer.add_scalar(f"{group}/{name}", value, step)
 
+    @_names_event_file
     def image(self, name: str, image: Tensor, step: int) -> None:
         """``frames/<name>``: a (C, H, W) image in [0, 1] (NaN pixels, of a corrupt input frame,
         black)."""
@@ -72,6 +109,7 @@ class RunLogger:
             image = torch.nan_to_num(image.detach(), nan=0.0).clamp(0, 1).cpu()
             self._writer.add_image(f"frames/{name}", image, step)
 
+    @_names_event_file
     def points(self, name: str, positions: Tensor, step: int, colors: Tensor | None = None) -> None:
         """``particles/<name>``: an (N, 3) point cloud; colours (N, 3) uint8, default by height."""
         if self._writer is None:
@@ -86,16 +124,19 @@ class RunLogger:
             global_step=step,
         )
 
+    @_names_event_file
     def figure(self, name: str, figure: Any, step: int = 0) -> None:
         """A matplotlib figure under ``frames/<name>``."""
         if self._writer is not None:
             self._writer.add_figure(f"frames/{name}", figure, step)
 
+    @_names_event_file
     def text(self, name: str, text: str, step: int = 0) -> None:
         """``run/<name>``: text (markdown) in the TEXT tab, e.g. the resolved config."""
         if self._writer is not None:
             self._writer.add_text(f"run/{name}", text, step)
 
+    @_names_event_file
     def hparams(self, hparams: dict[str, Any], metric_tags: list[str]) -> None:
         """Once at the end: the run's settings for the HPARAMS tab, against ``metric_tags``.
 
@@ -119,11 +160,13 @@ class RunLogger:
         for record in records:
             writer.add_summary(record)
 
+    @_names_event_file
     def flush(self) -> None:
         """Write pending events to disk (a killed run keeps what was flushed)."""
         if self._writer is not None:
             self._writer.flush()
 
+    @_names_event_file
     def close(self) -> None:
         """Flush and close the event file (further calls are no-ops)."""
         if self._writer is not None:

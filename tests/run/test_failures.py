@@ -16,6 +16,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 import wave
 from pathlib import Path
@@ -30,6 +31,7 @@ import torchfluid.runtime as runtime
 from torchfluid.cli import main
 from torchfluid.config import load_config
 from torchfluid.errors import UserError
+from torchfluid.logging import RunLogger
 from torchfluid.memory import MemoryPlanError
 from torchfluid.run import checkpoints, load_checkpoint, reconstruct
 
@@ -432,6 +434,50 @@ def test_a_full_disk_is_one_line_and_leaves_only_whole_files(tmp_path):
     assert "metrics.json" in names and not [n for n in names if n.startswith(".")], names
     metrics = json.loads("\n".join(line for line in listed if not line.startswith(str(disk))))
     assert metrics["status"] == "failed" and "No space left on device" in metrics["error"]
+
+
+@pytest.mark.slow
+def test_a_disk_too_full_for_the_reserve_is_one_line_and_leaves_no_lock(tmp_path):
+    """48 kB: less than the run's 1 MiB reserve, so the event file fails first (on
+    TensorBoard's writer thread, which prints no traceback); the line names it."""
+    if not _tmpfs_available():
+        pytest.skip("no mount namespace here")
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    run = disk / "run"
+    command = " ".join([
+        f"mount -t tmpfs -o size=48k tmpfs {disk} &&",
+        *_cli("--quiet", "reconstruct", str(GENTLE), "--out", str(run), "--set", *TINY),
+        f"; echo EXIT=$?; ls -a {run}",
+    ])
+    proc = subprocess.run(["unshare", "-rm", "sh", "-c", command], env=ENV,
+                          capture_output=True, text=True, timeout=300)
+    err = proc.stderr.strip().splitlines()
+    assert "EXIT=2" in proc.stdout and ".lock" not in proc.stdout, proc.stdout + proc.stderr
+    assert err == [f"torchfluid: error: {run}/events.out.tfevents.*: No space left on device"], err
+
+
+def test_the_event_writer_thread_keeps_a_failed_write_quiet_and_the_logger_names_the_file(
+        tmp_path, capsys):
+    logger = RunLogger(tmp_path)
+
+    def no_space(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    logger._writer.add_scalar = no_space  # noqa: SLF001 - the writer a full disk would fail
+    with pytest.raises(OSError, match="No space left") as caught:
+        logger.scalars("metrics", {"x": 1.0}, 0)
+    assert caught.value.filename == str(tmp_path / "events.out.tfevents.*")
+
+    class _AsyncWriterThread(threading.Thread):  # TensorBoard's name for its writer thread
+        def run(self):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+    thread = _AsyncWriterThread()
+    thread.start()
+    thread.join()
+    assert capsys.readouterr().err == ""
+    logger.close()
 
 
 @pytest.mark.slow

@@ -624,9 +624,11 @@ def _reconstruct(
             directory.discard()  # nothing reconstructed: leave nothing behind
         raise
     finally:
-        if run is not None:
-            run.close()
-        directory.close()
+        try:
+            if run is not None:
+                run.close()
+        finally:
+            directory.close()  # the lock goes even where closing the run fails (a full disk)
     if status == "interrupted":
         raise RunInterrupted(directory.path, run.progress.frames_done, stop.signum)
     return directory.path
