@@ -243,7 +243,8 @@ def run(argv: list[str]) -> int:
     for name in ("config", "video", "out", "resume", "json"):
         if getattr(args, name, None) == "":  # an unset shell variable: not "here", not "none"
             raise UserError(f"{'--' if name != 'config' else ''}{name} is empty; give a path")
-    from torchfluid.runtime import configure_messages  # torch: inside main's Ctrl-C handling
+    # imports torch (seconds): here, inside main's try, a Ctrl-C meanwhile exits 130 in one line
+    from torchfluid.runtime import configure_messages
 
     configure_messages(
         logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO

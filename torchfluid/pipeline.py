@@ -522,7 +522,7 @@ class Reconstructor:
         self.extent_x = frame_shape[1] * self.pixel_size
         self.extent_y = frame_shape[0] * self.pixel_size
         self.fields = fields or HeightFieldPass(cfg, device)
-        self.block = block or block_from_config(cfg, self.extent_x, self.extent_y)
+        self.block = block or block_from_config(cfg, self.extent_x, self.extent_y, PAIR_SKIN)
         b = self.block
         self.solver = make_solver(b, cfg, device)
         self.schedule = frame_schedule(cfg, fps, b)
@@ -565,23 +565,25 @@ class Reconstructor:
         h, w = info.frame_size
         extent_x, extent_y = w * info.pixel_size, h * info.pixel_size
         if cfg.fluid.spacing != "auto" and cfg.fluid.depth != "auto":
-            block, sizing = block_from_config(cfg, extent_x, extent_y), "fixed sizes"
+            block = block_from_config(cfg, extent_x, extent_y, PAIR_SKIN)
+            sizing = "fixed sizes"
         else:
             usable = torch.tensor(
                 [p is None for p in first.quality.problems], device=first.low.device
             )
             choice = choose_size(cfg.fluid, first.low, info.pixel_size, valid=usable)
+            cap = (coarsest_spacing(extent_x, extent_y, cfg.sph, PAIR_SKIN)
+                   if cfg.fluid.spacing == "auto" else None)
             block = FluidBlock.fit(
                 extent_x, extent_y, choice.spacing, choice.depth,
                 cfg.fluid.rest_level, cfg.sph.smoothing_ratio, cfg.sph.periodic,
-                keep_depth=not cfg.sph.periodic and cfg.fluid.depth != "auto",
-                max_spacing=(coarsest_spacing(extent_x, extent_y, cfg.sph)
-                             if cfg.fluid.spacing == "auto" else None),
+                keep_depth=not cfg.sph.periodic and cfg.fluid.depth != "auto", max_spacing=cap,
             )
-            if cfg.fluid.spacing != "auto":
-                check_spacing(block, cfg)
+            check_spacing(block, cfg, PAIR_SKIN)  # a given spacing; an auto one is within
+            capped = (f"; at most {cap:.4g} m, so that the searches wrap the patch"
+                      if cap is not None and choice.spacing > cap else "")
             sizing = (
-                f"{choice.reason} -> tiled: spacing {block.spacing:.4g} m, depth "
+                f"{choice.reason}{capped} -> tiled: spacing {block.spacing:.4g} m, depth "
                 f"{block.depth:.4g} m, {block.particle_count()} particles"
             )
         if budget is not None:

@@ -10,6 +10,7 @@ shows the warnings only.
 from __future__ import annotations
 
 import contextlib
+import errno
 import io
 import json
 import logging
@@ -294,7 +295,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except FileExistsError as exc:  # a file stands where a folder of the path should be
-        raise NotADirectoryError(exc.errno, "Not a directory (a file is in the way)",
+        raise NotADirectoryError(errno.ENOTDIR, "Not a directory (a file is in the way)",
                                  exc.filename) from None
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
     os.close(fd)

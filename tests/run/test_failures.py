@@ -235,14 +235,26 @@ def test_a_divergence_is_one_line_exit_2(tmp_path, monkeypatch, capsys):
     assert code == 2 and err == ["torchfluid: error: SPH diverged at step 7: reduce sph.dt_max"]
 
 
-def test_a_failed_run_leaves_a_folder_that_existed_as_it_was(tmp_path, capsys):
+def test_a_failed_run_leaves_a_folder_that_existed_as_it_was(tmp_path, capsys, monkeypatch):
+    """What the run wrote goes; what was there, and what someone else added meanwhile, stays;
+    a folder with a config.yaml of its own is refused."""
     out = tmp_path / "mine"
     out.mkdir()
     (out / "notes.txt").write_text("kept")
+    for_input = pipeline.Reconstructor.for_input
+
+    def meanwhile(*args, **kwargs):
+        (out / "added_by_someone.txt").write_text("also kept")
+        return for_input(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline.Reconstructor, "for_input", meanwhile)
     code = main(["reconstruct", str(GENTLE), "--out", str(out), "--set", *TINY[:2],
                  "fluid.spacing=0.5"])
     assert code == 2 and "too coarse" in capsys.readouterr().err
-    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
+    assert sorted(p.name for p in out.iterdir()) == ["added_by_someone.txt", "notes.txt"]
+    (out / "config.yaml").write_text("mine: 1\n")
+    assert main(["reconstruct", str(GENTLE), "--out", str(out), "--set", *TINY[:2]]) == 2
+    assert "holds a config.yaml of its own" in capsys.readouterr().err
 
 
 def test_synth_does_not_write_into_a_run_directory(tmp_path, capsys):
@@ -408,6 +420,16 @@ def _tmpfs_available() -> bool:
     return probe.returncode == 0
 
 
+def _on_tmpfs(disk: Path, size: str, run_args: list[str], then: str) -> subprocess.CompletedProcess:
+    """``torchfluid --quiet reconstruct RUN_ARGS`` on a tmpfs of ``size`` mounted at ``disk`` in
+    a mount namespace of its own, then the shell command ``then``."""
+    disk.mkdir()
+    command = " ".join([f"mount -t tmpfs -o size={size} tmpfs {disk} &&",
+                        *_cli("--quiet", "reconstruct", *run_args), f"; echo EXIT=$?; {then}"])
+    return subprocess.run(["unshare", "-rm", "sh", "-c", command], env=ENV,
+                          capture_output=True, text=True, timeout=300)
+
+
 @pytest.mark.slow
 def test_a_full_disk_is_one_line_and_leaves_only_whole_files(tmp_path):
     """A run on a 160 kB tmpfs (its own mount namespace): the disk fills during the run; the
@@ -415,16 +437,11 @@ def test_a_full_disk_is_one_line_and_leaves_only_whole_files(tmp_path):
     if not _tmpfs_available():
         pytest.skip("no mount namespace here; test_a_full_disk_without_tmpfs covers this")
     disk = tmp_path / "disk"
-    disk.mkdir()
     run = disk / "run"
-    command = " ".join([
-        f"mount -t tmpfs -o size=1400k tmpfs {disk} &&",
-        *_cli("--quiet", "reconstruct", str(GENTLE), "--out", str(run), "--set", *TINY,
-              "scene.frames=40", "output.checkpoint_every=1", "output.keep_checkpoints=40"),
-        f"; echo EXIT=$?; find {disk} -type f | sort; cat {run}/metrics.json",
-    ])
-    proc = subprocess.run(["unshare", "-rm", "sh", "-c", command], env=ENV,
-                          capture_output=True, text=True, timeout=300)
+    proc = _on_tmpfs(disk, "1400k", [
+        str(GENTLE), "--out", str(run), "--set", *TINY, "scene.frames=40",
+        "output.checkpoint_every=1", "output.keep_checkpoints=40",
+    ], f"find {disk} -type f | sort; cat {run}/metrics.json")
     err = proc.stderr.strip().splitlines()
     assert "EXIT=2" in proc.stdout, proc.stdout + proc.stderr
     assert len(err) == 1 and err[0].endswith("No space left on device"), err
@@ -443,15 +460,9 @@ def test_a_disk_too_full_for_the_reserve_is_one_line_and_leaves_no_lock(tmp_path
     if not _tmpfs_available():
         pytest.skip("no mount namespace here")
     disk = tmp_path / "disk"
-    disk.mkdir()
     run = disk / "run"
-    command = " ".join([
-        f"mount -t tmpfs -o size=48k tmpfs {disk} &&",
-        *_cli("--quiet", "reconstruct", str(GENTLE), "--out", str(run), "--set", *TINY),
-        f"; echo EXIT=$?; ls -a {run}",
-    ])
-    proc = subprocess.run(["unshare", "-rm", "sh", "-c", command], env=ENV,
-                          capture_output=True, text=True, timeout=300)
+    proc = _on_tmpfs(disk, "48k", [str(GENTLE), "--out", str(run), "--set", *TINY],
+                     f"ls -a {run}")
     err = proc.stderr.strip().splitlines()
     assert "EXIT=2" in proc.stdout and ".lock" not in proc.stdout, proc.stdout + proc.stderr
     assert err == [f"torchfluid: error: {run}/events.out.tfevents.*: No space left on device"], err

@@ -94,7 +94,7 @@ class FluidBlock:
             elif tiling:
                 n = max(tiling)
         if max_spacing is not None:
-            n = max(n, math.ceil(side / max_spacing - 1e-9))
+            n = max(n, math.ceil(side / max_spacing))
         s = side / n
         layers = max(2, round(depth / s))
         if layers * s > 10 * max(extent_x, extent_y):
@@ -237,23 +237,31 @@ def settle_with_cache(
     return state, cache
 
 
-def coarsest_spacing(extent_x: float, extent_y: float, sph: SPHConfig) -> float | None:
+def coarsest_spacing(
+    extent_x: float, extent_y: float, sph: SPHConfig, pair_skin: float = 0.0
+) -> float | None:
     """The coarsest fluid spacing whose neighbour searches can wrap an open-water (periodic)
-    patch: three grid cells of the widest search radius, h plus the larger of ``sph.skin`` and
-    the top of the auto skin's range, across its shorter side; None for a tank (no wrap).
+    patch: three grid cells of the widest search radius across its shorter side, h plus the
+    larger of the fluid list's skin (``sph.skin``; auto: the top of its range) and
+    ``pair_skin`` (another list's, fraction of h); None for a tank (no wrap).
 
     >>> round(coarsest_spacing(1.0, 1.0, SPHConfig()), 4)  # h = 2 spacings, skin up to 0.3 h
     0.1282
     """
     if not sph.periodic:
         return None
-    skin = max(SKIN_RANGE[1], 0.0 if sph.skin == "auto" else float(sph.skin))
-    return min(extent_x, extent_y) / min_periodic_length(sph.smoothing_ratio * (1.0 + skin))
+    skin = max(SKIN_RANGE[1] if sph.skin == "auto" else float(sph.skin), pair_skin)
+    radius = sph.smoothing_ratio * (1.0 + skin)
+    # a hair below the edge, which rounding would put on either side
+    return min(extent_x, extent_y) / min_periodic_length(radius) * (1.0 - 1e-9)
 
 
-def block_from_config(cfg: Config, extent_x: float, extent_y: float) -> FluidBlock:
+def block_from_config(
+    cfg: Config, extent_x: float, extent_y: float, pair_skin: float = 0.0
+) -> FluidBlock:
     """The fluid block of ``cfg.fluid`` (spacing and depth in metres) under an
-    ``extent_x x extent_y`` patch; ConfigError where the spacing is too coarse for it."""
+    ``extent_x x extent_y`` patch; ConfigError where the spacing is too coarse for it
+    (:func:`check_spacing`)."""
     f = cfg.fluid
     if f.spacing == "auto" or f.depth == "auto":
         raise ConfigError(
@@ -264,15 +272,15 @@ def block_from_config(cfg: Config, extent_x: float, extent_y: float) -> FluidBlo
         extent_x, extent_y, float(f.spacing), float(f.depth), f.rest_level,
         cfg.sph.smoothing_ratio, cfg.sph.periodic,
     )
-    check_spacing(block, cfg)
+    check_spacing(block, cfg, pair_skin)
     return block
 
 
-def check_spacing(block: FluidBlock, cfg: Config) -> None:
-    """ConfigError where the block of a given ``fluid.spacing`` is coarser than
-    :func:`coarsest_spacing` (auto sizing stays within it)."""
-    coarsest = coarsest_spacing(block.extent_x, block.extent_y, cfg.sph)
-    if coarsest is not None and block.spacing > coarsest * (1 + 1e-9):
+def check_spacing(block: FluidBlock, cfg: Config, pair_skin: float = 0.0) -> None:
+    """ConfigError where the block is coarser than :func:`coarsest_spacing` (auto sizing
+    stays within it)."""
+    coarsest = coarsest_spacing(block.extent_x, block.extent_y, cfg.sph, pair_skin)
+    if coarsest is not None and block.spacing > coarsest * (1.0 + 1e-12):
         raise ConfigError(
             f"fluid.spacing = {cfg.fluid.spacing:g} m is too coarse for the "
             f"{block.extent_x:.3g} x {block.extent_y:.3g} m open-water patch: its neighbour "

@@ -103,7 +103,7 @@ def choose_size(
     """
     if valid is not None and bool(valid.any()):
         waves = wavelength_range(low[valid], pixel_size)
-    else:  # no frame to size from: their fields (zero where not finite) give the bounds
+    else:  # every frame (none usable: their fields, zero where not finite, give the bounds)
         waves = wavelength_range(torch.nan_to_num(low, nan=0.0, posinf=0.0, neginf=0.0),
                                  pixel_size)
     why = []

@@ -178,6 +178,8 @@ def read_learned_checkpoint(
         raise UserError(f"learned-stage checkpoint not found: {p}")
     try:
         ckpt = torch.load(p, map_location=device, weights_only=True)
+    except OSError:
+        raise  # a file that cannot be read (permissions): its own one line
     except Exception as exc:  # noqa: BLE001 (any unpickling failure is a bad file)
         raise UserError(
             f"{p} is not a loadable checkpoint: expected a torch.save file of a "

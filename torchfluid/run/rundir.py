@@ -14,6 +14,7 @@ last metrics.json when the disk fills up (:meth:`RunDirectory.release_space`).
 from __future__ import annotations
 
 import fcntl
+import fnmatch
 import os
 import shutil
 from datetime import datetime
@@ -97,6 +98,12 @@ class RunDirectory:
             run-less folder), or None.
     """
 
+    #: What runs write into their directory (glob patterns; atomic writes' temporary names start
+    #: with a dot and the file's stem): in a folder that existed, a failed run removes these only.
+    OUTPUTS = ("config.yaml", "metrics.json", "events.out.tfevents.*", "checkpoints", "meshes",
+               "particles", "render_frames", "render.mp4", "heights.npz", "learned.pt",
+               ".config.*", ".metrics.*", ".heights.*", ".learned.*", ".lock", ".reserve")
+
     def __init__(self, path: Path, created: Path | None,
                  found: frozenset[str] | None = None) -> None:
         self.path = path
@@ -126,6 +133,9 @@ class RunDirectory:
             found = None if created is not None else frozenset(os.listdir(path))
         except OSError as exc:
             raise UserError(f"cannot create the run directory {path}: {exc.strerror}") from None
+        if found is not None and "config.yaml" in found and not holds_run(path):
+            raise UserError(f"{path} holds a config.yaml of its own (not a run's); choose "
+                            "another --out")
         run = cls(path, created, found)
         try:
             run._lock()
@@ -188,14 +198,20 @@ class RunDirectory:
         (self.path / RESERVE_FILE).unlink(missing_ok=True)
 
     def discard(self) -> None:
-        """Remove what this run created (in a folder that existed, what it added; nothing when
-        it resumed a run), and release the lock."""
+        """Remove what this run created (in a folder that existed, the run outputs it added,
+        :attr:`OUTPUTS`; nothing when it resumed a run), and release the lock."""
         self.close()
         if self.created is not None:
             shutil.rmtree(self.created, ignore_errors=True)
             self.created = None
         elif self.found is not None:
-            for name in set(os.listdir(self.path)) - self.found:
+            try:
+                added = set(os.listdir(self.path)) - self.found
+            except OSError:  # the folder went meanwhile: nothing to remove
+                added = set()
+            for name in added:
+                if not any(fnmatch.fnmatchcase(name, pattern) for pattern in self.OUTPUTS):
+                    continue  # not a run's: someone else's
                 target = self.path / name
                 if target.is_dir() and not target.is_symlink():
                     shutil.rmtree(target, ignore_errors=True)

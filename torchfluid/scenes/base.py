@@ -138,7 +138,7 @@ class Scene(ABC):
         self.seed = int(seed)
         self.faults = faults
         for name in ("black_frames", "saturated_frames", "dropped_frames"):
-            late = [k for k in getattr(faults, name, ()) if k >= self.frames]
+            late = [] if faults is None else [k for k in getattr(faults, name) if k >= self.frames]
             if late:
                 raise ConfigError(f"scene.faults.{name} = {late} names frames past the scene's "
                                   f"{self.frames} (scene.frames; frames count from 0)")

@@ -504,9 +504,13 @@ class WCSPHSolver:
         self.rest_density = cfg.rest_density
         self.mass = cfg.rest_density * self.spacing**dim
         self.gamma = cfg.gamma
-        if cfg.dt_min > cfg.dt_max:
-            raise ConfigError(f"sph.dt_min = {cfg.dt_min:g} s is above sph.dt_max = "
-                              f"{cfg.dt_max:g} s; the adaptive step lies between them")
+        ceilings = {"sph.dt_max": cfg.dt_max}
+        if cfg.solver == "dfsph":
+            ceilings["sph.dfsph_dt_max"] = cfg.dfsph_dt_max
+        for key, ceiling in ceilings.items():
+            if cfg.dt_min > ceiling:
+                raise ConfigError(f"sph.dt_min = {cfg.dt_min:g} s is above {key} = "
+                                  f"{ceiling:g} s; the adaptive step lies between them")
         height = fluid_height if fluid_height is not None else self.hi[-1] - self.lo[-1]
         self.sound_speed = sound_speed(cfg, height)
         self.stiffness = cfg.rest_density * self.sound_speed**2 / cfg.gamma

@@ -431,11 +431,11 @@ class _Trainer:
         norms = [float(norm)]
         if head is not None:
             norms.append(float(torch.nn.utils.clip_grad_norm_(head.parameters(), clip)))
-        # the gradients are every rank's sum: all ranks stop at the same step, weights unspoilt
+        # the gradients are averaged over the ranks: all stop at the same step, weights unspoilt
         if not all(math.isfinite(n) for n in norms):
             raise UserError(
                 f"training diverged at step {step}: the loss is {float(loss.detach()):.3g} and "
-                f"its gradients are not finite; lower optim.lr (now {lr_at(step, cfg):g})"
+                f"its gradients are not finite; lower optim.lr (now {cfg.optim.lr:g})"
             )
         self.opt.step()
         return {"total": float(loss.detach()), "shape": float(shape.detach().mean()),
