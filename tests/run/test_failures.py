@@ -254,7 +254,7 @@ def test_a_failed_run_leaves_a_folder_that_existed_as_it_was(tmp_path, capsys, m
     assert sorted(p.name for p in out.iterdir()) == ["added_by_someone.txt", "notes.txt"]
     (out / "config.yaml").write_text("mine: 1\n")
     assert main(["reconstruct", str(GENTLE), "--out", str(out), "--set", *TINY[:2]]) == 2
-    assert "holds a config.yaml of its own" in capsys.readouterr().err
+    assert "holds a config.yaml but no run" in capsys.readouterr().err
 
 
 def test_synth_does_not_write_into_a_run_directory(tmp_path, capsys):

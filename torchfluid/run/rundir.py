@@ -133,15 +133,15 @@ class RunDirectory:
             found = None if created is not None else frozenset(os.listdir(path))
         except OSError as exc:
             raise UserError(f"cannot create the run directory {path}: {exc.strerror}") from None
-        if found is not None and "config.yaml" in found and not holds_run(path):
-            raise UserError(f"{path} holds a config.yaml of its own (not a run's); choose "
-                            "another --out")
         run = cls(path, created, found)
         try:
             run._lock()
             if holds_run(path):
                 cure = f"continue it with --resume {path} or choose" if resumable else "choose"
                 raise UserError(f"{path} already holds a run; {cure} another --out")
+            if found is not None and "config.yaml" in found:  # not to be overwritten
+                raise UserError(f"{path} holds a config.yaml but no run (no metrics.json, no "
+                                "checkpoints); choose another --out, or remove it")
             write_text(path / "config.yaml", dump_yaml(cfg))
         except BaseException:
             run.discard()
