@@ -137,6 +137,9 @@ BAD_INPUTS = {
     "albedo 0": (lambda d: ["--set", "scene.shading.albedo=0"], "must be > 0.0"),
     "a fault past the last frame": (
         lambda d: ["--set", "scene.faults.black_frames=[99]"], "names frames past the scene's 3"),
+    "a frame rate of a frame a minute": (
+        lambda d: ["--set", "scene.fps=0.0167"], "more than 10,000: give the video's real frame "
+        "rate", ("reconstruct",)),
     "dt_min above dt_max": (
         lambda d: ["--set", "sph.dt_min=1", "sph.dt_max=0.1"], "is above sph.dt_max = 0.1 s",
         ("reconstruct",)),

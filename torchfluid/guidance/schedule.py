@@ -12,6 +12,10 @@ from dataclasses import dataclass
 
 from torchfluid.errors import ConfigError
 
+#: The most guided steps a video frame may take: frames so far apart (more than 27 s at the
+#: Quickstart's 2.67 ms step) are no guide to the water between them, and each would take hours.
+MAX_STEPS_PER_FRAME = 10_000
+
 
 @dataclass(frozen=True)
 class FrameSchedule:
@@ -48,7 +52,7 @@ class FrameSchedule:
                 "it must be at most 1/fps"
             )
         steps = max(1, round(interval / dt))
-        return cls(interval, steps, interval / steps, interpolate)
+        return cls(interval, _bounded(steps, fps), interval / steps, interpolate)
 
     @classmethod
     def within(cls, fps: float, dt_max: float, interpolate: bool = False) -> FrameSchedule:
@@ -61,13 +65,23 @@ class FrameSchedule:
             raise ConfigError(f"video frame rate must be > 0, got {fps}")
         interval = 1.0 / fps
         steps = steps_within(interval, dt_max)
-        return cls(interval, steps, interval / steps, interpolate)
+        return cls(interval, _bounded(steps, fps), interval / steps, interpolate)
 
     def target_weight(self, elapsed: float) -> float:
         """Interpolation weight of the next frame's targets ``elapsed`` seconds into the frame."""
         if not self.interpolate:
             return 1.0
         return min(1.0, elapsed / self.frame_interval)
+
+
+def _bounded(steps: int, fps: float) -> int:
+    if steps > MAX_STEPS_PER_FRAME:
+        raise ConfigError(
+            f"a frame rate of {fps:g} fps ({1.0 / fps:g} s between frames) needs {steps:,} "
+            f"guided steps a frame, more than {MAX_STEPS_PER_FRAME:,}: give the video's real "
+            "frame rate (video.fps)"
+        )
+    return steps
 
 
 def steps_within(duration: float, dt_max: float) -> int:
