@@ -158,3 +158,18 @@ def test_scientific_notation_and_text_for_nan_read_as_numbers():
             load_config(None, [f"fluid.spacing={text}"])
     with pytest.raises(ConfigError, match="expected a list of integers or null"):
         load_config(None, ["video.resize=5"])
+
+
+def test_keys_yaml_reads_as_null_or_numbers_are_unknown_keys(tmp_path):
+    path = tmp_path / "c.yaml"
+    for key in ("null", "3"):
+        path.write_text(f"{key}: 3\n")
+        with pytest.raises(ConfigError, match="unknown config key '(None|3)'; valid keys at the "
+                                              "top level"):
+            load_config(path)
+
+
+def test_numbers_beyond_what_float32_products_hold_are_out_of_range():
+    with pytest.raises(ConfigError, match="at most 1e\\+12 in size"):
+        load_config(None, ["video.camera.albedo=1e308"])
+    assert load_config(None, ["seed=123456789012345"]).seed == 123456789012345  # integers may

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
+import threading
 from pathlib import Path
 
 from torchfluid import __version__
@@ -319,15 +321,27 @@ def run(argv: list[str]) -> int:
     raise AssertionError(args.command)  # pragma: no cover
 
 
+class Terminated(BaseException):
+    """SIGTERM where the command has no handling of its own (before a run's frames): raised so
+    that what the command made is cleaned up on the way out."""
+
+
+def _terminate(signum: int, frame: object) -> None:
+    raise Terminated
+
+
 def main(argv: list[str] | None = None) -> int:
     """The ``torchfluid`` command; returns its exit code.
 
     A user error (:class:`~torchfluid.errors.UserError`), a file system error (a path under a
     file, a read-only or full disk) and running out of memory end with one line on stderr and
-    exit code 2; ``--debug`` shows the traceback instead. Ctrl-C exits 130.
+    exit code 2; ``--debug`` shows the traceback instead. Ctrl-C exits 130, SIGTERM 143 (a run's
+    frame loop first finishes its frame: docs/errors.md).
     """
     argv = sys.argv[1:] if argv is None else argv
     debug = "--debug" in argv
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
     try:
         return run(argv)
     except (UserError, OSError, MemoryError, RuntimeError) as exc:
@@ -339,6 +353,12 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("torchfluid: interrupted", file=sys.stderr)
         return 130
+    except Terminated:
+        print("torchfluid: terminated", file=sys.stderr)
+        return 128 + signal.SIGTERM
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

@@ -346,7 +346,8 @@ class SPHConfig:
     clamp_negative_pressure: bool = param(
         True, "Clamp Tait pressure at 0 (no tension at the free surface)."
     )
-    gravity: float = param(9.81, "Gravity, m/s^2, acting along -z (or -y in 2D).", ge=0.0)
+    gravity: float = param(9.81, "Gravity, m/s^2, acting along -z (or -y in 2D).", ge=0.0,
+                           le=1000.0)
     cfl: float = param(
         0.4, "CFL factor lambda in dt <= lambda h' / (c + v_max), h' = h/2 the smoothing length.",
         gt=0.0, le=1.0,
@@ -839,7 +840,8 @@ def _build(cls: type, raw: Any, prefix: str) -> Any:
     unknown = [k for k in raw if k not in names]
     if unknown:
         raise ConfigError(
-            f"unknown config key {prefix + unknown[0]!r}; valid keys at {where}: {', '.join(names)}"
+            f"unknown config key {prefix + str(unknown[0])!r}; valid keys at {where}: "
+            f"{', '.join(names)}"
         )
     hints = typing.get_type_hints(cls)
     values = {}
@@ -865,6 +867,10 @@ def _accepts_auto(cls: type, name: str) -> bool:
     )
 
 
+#: The largest magnitude a real-valued config number may have (float32 holds up to 3.4e38, and
+#: the products of a few such numbers overflow it).
+MAX_MAGNITUDE = 1e12
+
 _BOUNDS = (
     ("ge", lambda v, b: v >= b, ">="),
     ("gt", lambda v, b: v > b, ">"),
@@ -878,6 +884,8 @@ def _check_number(key: str, value: Any, meta: typing.Mapping[str, Any]) -> None:
         return
     if not math.isfinite(value):
         raise ConfigError(f"{key} = {value!r} is not a finite number")
+    if isinstance(value, float) and abs(value) > MAX_MAGNITUDE:  # float32 products overflow
+        raise ConfigError(f"{key} = {value!r} is out of range: at most {MAX_MAGNITUDE:g} in size")
     for bound, ok, word in _BOUNDS:
         b = meta.get(bound)
         if b is not None and not ok(value, b):

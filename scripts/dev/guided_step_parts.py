@@ -35,8 +35,9 @@ def median_ms(fn, repeat: int = 30) -> float:
     return 1e3 * statistics.median(times)
 
 
-def main() -> None:
-    torch.set_num_threads(1)
+def captured_frame(overrides: list[str]):
+    """``advance_frame`` itself, and the Reconstructor and the arguments of the Quickstart's
+    frame :data:`FRAME` (a run of FRAME + 1 frames with ``overrides``)."""
     captured = {}
     advance = pipeline.Reconstructor.advance_frame
 
@@ -51,13 +52,18 @@ def main() -> None:
     quiet = ["output.render_video=false", "output.meshes=false", "output.particles=false"]
     try:
         cli(["-q", "reconstruct", "configs/gentle_waves.yaml", "--out", f"{out}/run", "--set",
-             f"scene.frames={FRAME + 1}", *quiet, *sys.argv[1:]])
+             f"scene.frames={FRAME + 1}", *quiet, *overrides])
     except SystemExit:
         pass
     finally:
         shutil.rmtree(out, ignore_errors=True)
-    pipeline.Reconstructor.advance_frame = advance
-    rec, args, kwargs = captured["rec"], captured["args"], captured["kwargs"]
+        pipeline.Reconstructor.advance_frame = advance
+    return advance, captured["rec"], captured["args"], captured["kwargs"]
+
+
+def main() -> None:
+    torch.set_num_threads(1)
+    advance, rec, args, kwargs = captured_frame(sys.argv[1:])
     fluid, _, targets, offset, _ = args
     surface = kwargs.get("surface")
     solver = rec.solver

@@ -13,18 +13,12 @@ frame are made of.
 
 import argparse
 import multiprocessing
-import shutil
 import statistics
-import tempfile
 import threading
 import time
 
 import torch
-
-import torchfluid.pipeline as pipeline
-from torchfluid.cli import main as cli
-
-FRAME = 4
+from guided_step_parts import captured_frame  # this folder, first on the script's path
 
 
 def busy(until: float) -> None:
@@ -37,37 +31,12 @@ def busy(until: float) -> None:
         [i * i for i in range(2_000)]
 
 
-def captured_frame():
-    """The Reconstructor and the arguments of frame 4's advance_frame."""
-    captured = {}
-    advance = pipeline.Reconstructor.advance_frame
-
-    def capture(self, fluid, frame, targets, offset, previous=None, **kwargs):
-        if frame == FRAME:
-            captured.update(rec=self, args=(fluid, frame, targets, offset, previous),
-                            kwargs=kwargs)
-        return advance(self, fluid, frame, targets, offset, previous, **kwargs)
-
-    pipeline.Reconstructor.advance_frame = capture
-    out = tempfile.mkdtemp()
-    try:
-        cli(["-q", "reconstruct", "configs/gentle_waves.yaml", "--out", f"{out}/run", "--set",
-             f"scene.frames={FRAME + 1}", "output.render_video=false", "output.meshes=false",
-             "output.particles=false"])
-    except SystemExit:
-        pass
-    finally:
-        shutil.rmtree(out, ignore_errors=True)
-        pipeline.Reconstructor.advance_frame = advance
-    return advance, captured["rec"], captured["args"], captured["kwargs"]
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=4)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    advance, rec, frame_args, kwargs = captured_frame()
+    advance, rec, frame_args, kwargs = captured_frame([])
 
     def frame_ms(repeat: int = 5) -> float:
         times = []

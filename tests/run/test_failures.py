@@ -105,6 +105,18 @@ BAD_INPUTS = {
     "a pipe as video": (
         lambda d: ["--video", str(_fifo(d / "pipe.mp4"))], "is neither a file nor a folder"),
     "empty --video": (lambda d: ["--video", ""], "--video is empty; give a path"),
+    "truth holding NaN": (
+        lambda d: ["--video", str(_video(d / "v.mp4")), "--set",
+                   f"video.truth={_truth(d / 't.npz', nan=True)}"],
+        "1 heights of the selected frames are NaN or inf"),
+    "truth not an npz": (
+        lambda d: ["--video", str(_video(d / "v.mp4")), "--set",
+                   f"video.truth={_write(d / 't.npz', b'not a truth')}"],
+        "is not an .npz of numbers holding 'heights' (T, 1, H, W)"),
+    "a huge albedo": (
+        lambda d: ["--video", str(_video(d / "v.mp4")), "--set", "video.camera.albedo=1e308"],
+        "is out of range: at most 1e+12 in size"),
+    "gravity of a star": (lambda d: ["--set", "sph.gravity=1e5"], "must be <= 1000.0"),
     "empty --out": (lambda d: ["--out", ""], "--out is empty; give a path"),
     "empty video file": (
         lambda d: ["--video", str(_touch(d / "empty.mp4"))], "cannot be opened"),
@@ -190,6 +202,14 @@ def _wav(path: Path) -> Path:
 
 def _mkdir(path: Path) -> Path:
     path.mkdir()
+    return path
+
+
+def _truth(path: Path, frames: int = 3, size: int = 16, nan: bool = False) -> Path:
+    heights = np.zeros((frames, 1, size, size), np.float32)
+    if nan:
+        heights[1, 0, 3, 3] = np.nan
+    np.savez(path, heights=heights)
     return path
 
 
@@ -408,6 +428,24 @@ def test_sigterm_stops_after_the_frame_like_ctrl_c(tmp_path):
     assert main(["reconstruct", str(GENTLE), "--set", *TINY, f"scene.frames={frames}",
                  "--resume", str(run)]) == 0
     assert json.loads((run / "metrics.json").read_text())["status"] == "complete"
+
+
+@pytest.mark.slow
+def test_sigterm_before_the_first_frame_leaves_nothing(tmp_path):
+    """SIGTERM while the fluid settles (a long settle): one line, 143, no run directory."""
+    run = tmp_path / "run"
+    proc = subprocess.Popen(
+        _cli("reconstruct", str(GENTLE), "--out", str(run), "--set", *TINY,
+             "guidance.settle_time=60"),
+        env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    _wait_for(run / "config.yaml", proc)
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    assert err.strip().splitlines()[-1] == "torchfluid: terminated" and "Traceback" not in err
+    assert not run.exists()
 
 
 # --------------------------------------------------------------------------- a full disk

@@ -98,7 +98,11 @@ class FluidBlock:
         s = side / n
         layers = max(2, round(depth / s))
         if layers * s > 10 * max(extent_x, extent_y):
-            raise ConfigError(f"fluid depth {depth} m is out of proportion to the patch")
+            raise ConfigError(
+                f"fluid depth {layers * s:.3g} m is more than 10 times the "
+                f"{max(extent_x, extent_y):.3g} m patch (the frame's pixels times "
+                "video.pixel_size): check video.pixel_size, or fluid.depth"
+            )
         return cls(extent_x, extent_y, s, layers * s, rest_level, smoothing_ratio, periodic)
 
     @property

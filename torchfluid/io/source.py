@@ -187,14 +187,20 @@ def _video_truth(video_cfg, info: SourceInfo):
             heights = np.asarray(data["heights"], dtype=np.float32)
     except (OSError, ValueError, KeyError) as exc:
         raise VideoError(
-            f"video.truth {path} is not an .npz holding 'heights' (T, 1, H, W): {exc}"
+            f"video.truth {path} is not an .npz of numbers holding 'heights' (T, 1, H, W) "
+            f"({type(exc).__name__})"
         ) from None
     if heights.ndim != 4 or heights.shape[1] != 1 or heights.shape[2:] != info.frame_size:
         raise VideoError(
             f"video.truth {path}: heights of shape {heights.shape}, expected (T, 1, "
             f"{info.frame_size[0]}, {info.frame_size[1]}) for the frames read"
         )
-    return heights[video_cfg.start : video_cfg.stop : video_cfg.step]
+    selected = heights[video_cfg.start : video_cfg.stop : video_cfg.step]
+    bad = int((~np.isfinite(selected)).sum())
+    if bad:
+        raise VideoError(f"video.truth {path}: {bad:,} heights of the selected frames are NaN or "
+                         "inf; the truth must be finite wherever it is given")
+    return selected
 
 
 def _scene_source(cfg: Config) -> Source:
