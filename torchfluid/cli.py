@@ -22,7 +22,9 @@ class _Parser(argparse.ArgumentParser):
     """argparse whose usage errors are user errors (one line, exit 2)."""
 
     def error(self, message: str) -> None:  # type: ignore[override]
-        raise UserError(f"{self.prog}: {message}")
+        # the line starts "torchfluid: error: " already; a subcommand's parser names it
+        command = self.prog.removeprefix("torchfluid").strip()
+        raise UserError(f"{command}: {message}" if command else message)
 
 
 def _common_options(defaults: bool) -> argparse.ArgumentParser:
