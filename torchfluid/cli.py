@@ -8,6 +8,7 @@ can cause (:class:`~torchfluid.errors.UserError`) end with one line on stderr an
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import signal
 import sys
@@ -15,7 +16,7 @@ import threading
 from pathlib import Path
 
 from torchfluid import __version__
-from torchfluid.errors import UserError, error_line, out_of_memory
+from torchfluid.errors import ConfigError, UserError, error_line, out_of_memory
 
 
 class _Parser(argparse.ArgumentParser):
@@ -211,7 +212,32 @@ def _load(args: argparse.Namespace):
         if args.threads < 1:
             raise UserError(f"--threads must be >= 1, got {args.threads}")
         overrides.append(f"threads={args.threads}")
-    return load_config(args.config, overrides)
+    with _naming_the_other_kind(args.config, "train"):
+        return load_config(args.config, overrides)
+
+
+@contextlib.contextmanager
+def _naming_the_other_kind(path: str | None, other: str):
+    """Turn an unknown top-level key of ``path`` into "PATH is a ... config" where the file
+    loads as the other kind (an experiment's config given to ``train``, or a training config
+    given to ``reconstruct`` and the like)."""
+    try:
+        yield
+    except ConfigError as exc:
+        text = str(exc)
+        key = text.split("'")[1] if text.startswith("unknown config key '") else ""
+        if path is None or not key or "." in key:  # a nested key is a typo, not the other kind
+            raise
+        from torchfluid.config import load_config
+        from torchfluid.train import load_train_config
+
+        try:
+            (load_train_config if other == "train" else load_config)(path)
+        except UserError:
+            raise exc from None
+        kind = "a training config" if other == "train" else "an experiment config"
+        command = "train" if other == "train" else "reconstruct (and config, synth, heights)"
+        raise ConfigError(f"{path} is {kind}: torchfluid {command} reads it") from None
 
 
 def _run_check(kind: str, args: argparse.Namespace) -> int:
@@ -294,7 +320,9 @@ def run(argv: list[str]) -> int:
         if args.device:
             overrides.append(f"device={args.device}")
         try:
-            run_dir = train(load_train_config(args.config, overrides), args.resume or args.out,
+            with _naming_the_other_kind(args.config, "reconstruct"):
+                cfg = load_train_config(args.config, overrides)
+            run_dir = train(cfg, args.resume or args.out,
                             resume=bool(args.resume), progress=not args.quiet)
         except RunInterrupted as exc:
             print(f"torchfluid: {exc}; continue with --resume {exc.run_dir}", file=sys.stderr)

@@ -59,6 +59,11 @@ def test_train_config_errors(tmp_path, capsys):
     assert main(["train", str(TINY), "--set", "model.frames=2"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "model.frames = 2 must be odd" in err[0]
+    assert main(["config", str(TINY)]) == 2
+    assert capsys.readouterr().err.strip() == (
+        f"torchfluid: error: {TINY} is a training config: torchfluid train reads it")
+    assert main(["train", str(ROOT / "configs" / "gentle_waves.yaml")]) == 2
+    assert "is an experiment config: torchfluid reconstruct" in capsys.readouterr().err
     for empty in ("model.widths", "data.sizes", "data.families"):
         with pytest.raises(ConfigError, match=f"{empty} = \\[\\] must hold at least one value"):
             load_train_config(TINY, [f"{empty}=[]"])
