@@ -16,7 +16,7 @@ import threading
 from pathlib import Path
 
 from torchfluid import __version__
-from torchfluid.errors import ConfigError, UserError, error_line, out_of_memory
+from torchfluid.errors import ConfigError, UnknownConfigKey, UserError, error_line, out_of_memory
 
 
 class _Parser(argparse.ArgumentParser):
@@ -223,10 +223,8 @@ def _naming_the_other_kind(path: str | None, other: str):
     given to ``reconstruct`` and the like)."""
     try:
         yield
-    except ConfigError as exc:
-        text = str(exc)
-        key = text.split("'")[1] if text.startswith("unknown config key '") else ""
-        if path is None or not key or "." in key:  # a nested key is a typo, not the other kind
+    except UnknownConfigKey as exc:
+        if path is None or "." in exc.key:  # a nested key is a typo, not the other kind
             raise
         from torchfluid.config import load_config
         from torchfluid.train import load_train_config

@@ -26,7 +26,7 @@ from typing import Any, Literal
 
 import yaml
 
-from torchfluid.errors import ConfigError
+from torchfluid.errors import ConfigError, UnknownConfigKey
 
 AUTO = "auto"
 #: What an RGB colour accepts: three values in [0, 1].
@@ -839,9 +839,9 @@ def _build(cls: type, raw: Any, prefix: str) -> Any:
     names = [f.name for f in dataclasses.fields(cls)]
     unknown = [k for k in raw if k not in names]
     if unknown:
-        raise ConfigError(
-            f"unknown config key {prefix + str(unknown[0])!r}; valid keys at {where}: "
-            f"{', '.join(names)}"
+        key = prefix + str(unknown[0])
+        raise UnknownConfigKey(
+            f"unknown config key {key!r}; valid keys at {where}: {', '.join(names)}", key
         )
     hints = typing.get_type_hints(cls)
     values = {}

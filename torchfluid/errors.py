@@ -16,6 +16,14 @@ class ConfigError(UserError, ValueError):
     """A config key that does not exist, or a value of the wrong type or out of range."""
 
 
+class UnknownConfigKey(ConfigError):
+    """A config key that does not exist; ``key`` is its dotted name."""
+
+    def __init__(self, message: str, key: str) -> None:
+        super().__init__(message)
+        self.key = key
+
+
 class VideoError(UserError, ValueError):
     """A video file or image folder that cannot be read as frames."""
 

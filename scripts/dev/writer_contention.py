@@ -18,7 +18,7 @@ import threading
 import time
 
 import torch
-from guided_step_parts import captured_frame  # this folder, first on the script's path
+from guided_step_parts import captured_frame, median_ms  # this folder, first on the path
 
 
 def busy(until: float) -> None:
@@ -39,12 +39,7 @@ def main() -> None:
     advance, rec, frame_args, kwargs = captured_frame([])
 
     def frame_ms(repeat: int = 5) -> float:
-        times = []
-        for _ in range(repeat):
-            start = time.perf_counter()
-            advance(rec, *frame_args, **kwargs)
-            times.append(time.perf_counter() - start)
-        return 1e3 * statistics.median(times)
+        return median_ms(lambda: advance(rec, *frame_args, **kwargs), repeat)
 
     results: dict[str, list[float]] = {"alone": [], "beside a thread": [],
                                        "beside a process": []}

@@ -67,7 +67,7 @@ def test_the_system_is_symmetric_and_alpha_is_its_inverse_diagonal():
 def test_a_resting_column_stays_at_rest_undamped():
     # the hydrostatic check's 2D column, 10 x 20 particles: settle 0.3 s under a drag, then 1 s
     # without it. In float64: in float32 the solves' rounding keeps the fastest particle at
-    # 0.01-0.04 m/s, by the CPU's vector width (AVX2 / AVX-512), where float64 shows the decay.
+    # 0.013 m/s (AVX2) to 0.039 m/s (AVX-512), by the CPU.
     solver, state = _column(depth=0.2, dtype=torch.float64)
     drag = lambda s, r: -s.velocities / 0.02  # noqa: E731
     state, cache, settle = solver.advance(state, 0.3, external_acceleration=drag)

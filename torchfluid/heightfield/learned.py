@@ -35,6 +35,7 @@ from torch import nn
 
 from torchfluid.config import Config
 from torchfluid.errors import UserError
+from torchfluid.heightfield import sfs_net
 from torchfluid.heightfield.light_estimate import LightEstimate, frame_skewness
 from torchfluid.heightfield.pentland import with_agreed_mean_slope
 from torchfluid.heightfield.quality import OVERBRIGHT_WARN_FRACTION
@@ -383,10 +384,12 @@ class LearnedStage(HeightFieldStage):
                 f"the learned network returned {shape} for frames {tuple(frames.shape)}: its "
                 "architecture must map (T, 1, H, W) frames to (T, 1, H, W) heights"
             )
+        if not (self.adds_plane and self.model is not None):
+            return z
         light = (Light.from_direction(self.light_estimate[0].tolist())
                  if self.light_input == "estimate" and self.light_estimate is not None
                  else self.light)
-        if self.adds_plane and self.model is not None and light is not None:
+        if light is not None:
             shares = self.model.overbright_fraction(frames)
             z = with_agreed_mean_slope(
                 z, self.model.reflectance(frames), light, self.regularization,
@@ -394,12 +397,15 @@ class LearnedStage(HeightFieldStage):
             )
         return z
 
-    def estimated_light(self, windows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def estimated_light(
+        self, windows: torch.Tensor, each: sfs_net.LightEstimate | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """The network's light for (T, K, H, W) ``windows``, (T, 3): its light head's, pooled over
         them, on the side :func:`crest_side` chooses from all of them (on a few frames the
-        skewness is a noisy cue); and the network's heights under it (T, 1, H, W)."""
-        pooled = self.network.estimate_light(windows).pooled().direction()
-        return crest_side(self.network, windows, pooled)
+        skewness is a noisy cue); and the network's heights under it (T, 1, H, W). ``each``:
+        the light head's estimate for the windows, when the caller has it."""
+        each = self.network.estimate_light(windows) if each is None else each
+        return crest_side(self.network, windows, each.pooled().direction())
 
     def light_estimate_deg(self) -> list[tuple[float, float]] | None:
         """(tilt, slant) in degrees of :attr:`light_estimate` per frame, or None."""
@@ -431,7 +437,7 @@ def estimate_light_learned(frames: torch.Tensor, stage: LearnedStage, tilt: floa
     with torch.no_grad():
         windows = temporal_windows(frames, int(getattr(stage.network, "frames", 1)))
         each = stage.network.estimate_light(windows)
-        direction, _ = stage.estimated_light(windows)
+        direction, _ = stage.estimated_light(windows, each)
     found = Light.from_direction(direction[0].tolist())
     axes = torch.rad2deg(0.5 * torch.atan2(each.axis[:, 1], each.axis[:, 0])).double()
     off_axis = torch.remainder(axes - found.tilt_deg + 90.0, 180.0) - 90.0

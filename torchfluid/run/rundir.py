@@ -102,7 +102,7 @@ class RunDirectory:
     #: with a dot and the file's stem): in a folder that existed, a failed run removes these only.
     OUTPUTS = ("config.yaml", "metrics.json", "events.out.tfevents.*", "checkpoints", "meshes",
                "particles", "render_frames", "render.mp4", "heights.npz", "learned.pt",
-               ".config.*", ".metrics.*", ".heights.*", ".learned.*", ".lock", ".reserve")
+               ".config.*", ".metrics.*", ".heights.*", ".learned.*", LOCK_FILE, RESERVE_FILE)
 
     def __init__(self, path: Path, created: Path | None,
                  found: frozenset[str] | None = None) -> None:
