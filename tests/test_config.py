@@ -173,3 +173,12 @@ def test_numbers_beyond_what_float32_products_hold_are_out_of_range():
     with pytest.raises(ConfigError, match="at most 1e\\+12 in size"):
         load_config(None, ["video.camera.albedo=1e308"])
     assert load_config(None, ["seed=123456789012345"]).seed == 123456789012345  # integers may
+
+
+def test_auto_over_auto_keeps_the_keys_in_files_as_on_the_command_line(tmp_path):
+    (tmp_path / "a.yaml").write_text("light: {estimator: learned}\n")
+    (tmp_path / "b.yaml").write_text("extends: a.yaml\nlight: auto\n")
+    (tmp_path / "c.yaml").write_text("extends: b.yaml\nlight: auto\n")
+    assert load_config(tmp_path / "c.yaml").light.estimator == "learned"
+    assert load_config(tmp_path / "a.yaml", ["light=auto", "light=auto"]).light.estimator == (
+        "learned")

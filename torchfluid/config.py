@@ -789,7 +789,7 @@ def _merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
         if isinstance(value, dict) and isinstance(below, dict):
             out[key] = _merge(below, value)
         elif value == AUTO and isinstance(below, dict):
-            out[key] = {SECTION_AUTO: {k: v for k, v in below.items() if k != SECTION_AUTO}}
+            out[key] = _auto_over(below)
         else:
             out[key] = value
     return out
@@ -799,6 +799,13 @@ def _merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
 #: that ``light=auto light.estimator=learned`` (in either order) keeps both. Its value holds the
 #: keys set before it, of which those that cannot be auto survive.
 SECTION_AUTO = "<auto>"
+
+
+def _auto_over(earlier: dict[str, Any]) -> dict[str, Any]:
+    """``auto`` set over a section's keys (``earlier``, maybe itself an auto over older ones):
+    the auto, keeping all of them for the keys that cannot be auto."""
+    older = earlier.get(SECTION_AUTO) or {}
+    return {SECTION_AUTO: {**older, **{k: v for k, v in earlier.items() if k != SECTION_AUTO}}}
 
 
 def _set_dotted(raw: dict[str, Any], key: str, value: Any) -> None:
@@ -812,8 +819,7 @@ def _set_dotted(raw: dict[str, Any], key: str, value: Any) -> None:
         node = child
     earlier = node.get(parts[-1])
     if value == AUTO and isinstance(earlier, dict):
-        older = earlier.get(SECTION_AUTO) or {}
-        value = {SECTION_AUTO: {**older, **{k: v for k, v in earlier.items() if k != SECTION_AUTO}}}
+        value = _auto_over(earlier)
     node[parts[-1]] = value
 
 
