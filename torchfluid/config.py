@@ -253,7 +253,7 @@ class HeightFieldConfig:
     regularization: float = param(
         0.002, "Pentland: Tikhonov weight relative to the light's largest transfer.", gt=0.0
     )
-    fit_iterations: int = param(100, "lambert_fit: L-BFGS iterations per chunk.", ge=1)
+    fit_iterations: int = param(200, "lambert_fit: L-BFGS iterations per frame.", ge=1)
     fit_smoothness: float = param(1e-3, "lambert_fit: weight of the slope penalty.", ge=0.0)
     fit_start: str = param(
         "pentland",

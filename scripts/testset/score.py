@@ -5,7 +5,8 @@ Every video goes through torchfluid's command line alone, with the light and the
 (``--set``, from OUT/manifest.json) and its ground truth given only to score it (``video.truth``);
 nothing else of the video is known to the run unless ``--camera given`` passes its camera too.
 
-* ``torchfluid heights`` for every stage: the low-frequency field (what the fluid follows) against
+* ``torchfluid heights`` for every stage: the low-frequency field (what the fluid follows), and the
+  whole height field (``heightfield_full_rel``), against
   the truth, RMSE over the truth's standard deviation, from heights.npz, and the photometric
   residual where the version reports it;
 * ``torchfluid reconstruct`` for the stages of ``--fluid``: the fluid surface against the truth
@@ -55,6 +56,13 @@ def command(name: str, config: Path, video: Path, out: str, settings: list[str],
             str(video / "frames"), "--out", out, "--device", "cpu", "--set", *settings]
 
 
+def relative_rmse(field: np.ndarray, truth: np.ndarray) -> float:
+    """RMSE of fields (T, 1, H, W), their means removed, over the truth's std; mean over T."""
+    field = field - field.mean(axis=(2, 3), keepdims=True)
+    rel = np.sqrt(((field - truth) ** 2).mean(axis=(1, 2, 3))) / truth.std(axis=(1, 2, 3))
+    return float(rel.mean())
+
+
 def heights(video: Path, entry: dict, stage: str, args) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         proc = subprocess.run(command("heights", args.config, video, f"{tmp}/run",
@@ -64,10 +72,10 @@ def heights(video: Path, entry: dict, stage: str, args) -> dict:
             return {"error": proc.stderr.strip().splitlines()[-1]}
         data = np.load(f"{tmp}/run/heights.npz")
         low, truth = data["low"].astype(np.float64), data["ground_truth"].astype(np.float64)
+        full = data["heights"].astype(np.float64)
         summary = json.loads(Path(f"{tmp}/run/metrics.json").read_text())["summary"]
-    low = low - low.mean(axis=(2, 3), keepdims=True)
-    rel = np.sqrt(((low - truth) ** 2).mean(axis=(1, 2, 3))) / truth.std(axis=(1, 2, 3))
-    return {"heightfield_rel": float(rel.mean()),
+    return {"heightfield_rel": relative_rmse(low, truth),
+            "heightfield_full_rel": relative_rmse(full, truth),
             "photometric_residual": summary.get("photometric_residual_mean"),
             "light": summary.get("light"), "light_estimate": summary.get("light_estimate"),
             "light_error_deg": summary.get("light_error_deg_mean")}

@@ -98,6 +98,17 @@ def test_fit_heights_scale_offset_and_sign():
         fit_heights(truth, truth[:1])
 
 
+def test_lambert_fit_heights_of_a_frame_do_not_depend_on_its_chunk():
+    cfg, frames, _ = scene_chunk("gentle_waves", 45.0, frames=3)
+    cfg = dataclasses.replace(cfg, heightfield=dataclasses.replace(
+        cfg.heightfield, stage="lambert_fit", fit_iterations=20))
+    stage = build_stage(cfg)
+    together = stage(frames)
+    alone = torch.cat([stage(frames[k : k + 1]) for k in range(3)])
+    # the Pentland start's batched FFT rounds differently; the fit only amplifies that
+    assert (together - alone).abs().max() < 1e-3 * together.std()
+
+
 @pytest.mark.cuda
 @pytest.mark.parametrize("name", ["pentland", "lambert_fit"])
 def test_stages_on_cuda(name):

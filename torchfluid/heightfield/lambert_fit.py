@@ -28,7 +28,7 @@ from torchfluid.imaging import ImageModel, Light, check_frames, lambert_cosine
 def lambert_fit_sfs(
     reflectance: torch.Tensor,
     light: Light,
-    iterations: int = 100,
+    iterations: int = 200,
     smoothness: float = 1e-3,
     regularization: float = 0.002,
     init: torch.Tensor | None = None,
@@ -36,10 +36,13 @@ def lambert_fit_sfs(
 ) -> torch.Tensor:
     """Heights (T, 1, H, W) in pixel units fitted to reflectance images (T, 1, H, W).
 
+    Each frame is fitted alone, so a frame's heights do not depend on the frames beside it in
+    a chunk.
+
     Args:
         reflectance: ``R = n . l`` per pixel.
         light: the light.
-        iterations: L-BFGS iterations (for the whole chunk; frames are independent terms).
+        iterations: L-BFGS iterations per frame.
         smoothness: weight of the slope penalty.
         regularization: Tikhonov weight of the Pentland start.
         init: start heights (pixel units) instead of the Pentland solution.
@@ -57,6 +60,17 @@ def lambert_fit_sfs(
         pentland_sfs(target, light, regularization, plane=plane) if init is None
         else init.detach()
     )
+    z = torch.cat([
+        _fit_frame(target[k : k + 1], start[k : k + 1], light, iterations, smoothness)
+        for k in range(target.shape[0])
+    ])
+    return z if plane else remove_plane(z)
+
+
+def _fit_frame(
+    target: torch.Tensor, start: torch.Tensor, light: Light, iterations: int, smoothness: float
+) -> torch.Tensor:
+    """One frame's heights (1, 1, H, W): L-BFGS on the render misfit from ``start``."""
     z = start.clone().requires_grad_(True)
     opt = torch.optim.LBFGS(
         [z],
@@ -78,7 +92,7 @@ def lambert_fit_sfs(
 
     with torch.enable_grad():
         opt.step(closure)
-    return z.detach() if plane else remove_plane(z.detach())
+    return z.detach()
 
 
 class LambertFit(ShadingStage):
@@ -87,7 +101,7 @@ class LambertFit(ShadingStage):
     Args:
         model: the light and camera assumed (the scene's); gives the pixel size.
         height_scale: multiplier from pixel units to ``pixel_size`` metres.
-        iterations: L-BFGS iterations per chunk.
+        iterations: L-BFGS iterations per frame.
         smoothness: weight of the slope penalty.
         regularization: Tikhonov weight of the Pentland start.
         start: a stage whose :meth:`~torchfluid.heightfield.stage.HeightFieldStage.estimate`
@@ -103,7 +117,7 @@ class LambertFit(ShadingStage):
         model: ImageModel,
         *,
         height_scale: float = 1.0,
-        iterations: int = 100,
+        iterations: int = 200,
         smoothness: float = 1e-3,
         regularization: float = 0.002,
         start: HeightFieldStage | None = None,
