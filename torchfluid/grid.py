@@ -206,6 +206,39 @@ def surface_gradients(
     raise ValueError(f"scheme must be 'central' or 'backward', got {scheme!r}")
 
 
+def surface_gradients_transpose(
+    gx: torch.Tensor, gy: torch.Tensor, pixel_size: float = 1.0
+) -> torch.Tensor:
+    """The transpose of the central :func:`surface_gradients`: ``sum(dz/dx gx + dz/dy gy) =
+    sum(z r)`` for every ``z``, ``r`` the result. So ``r`` is the gradient with respect to the
+    heights of a function of the slopes whose gradients with respect to them are ``gx``, ``gy``.
+
+    Args:
+        gx, gy: (..., H, W), H, W >= 2.
+        pixel_size: the grid spacing of the slopes.
+
+    >>> z, gx, gy = torch.randn(3, 1, 1, 5, 4, dtype=torch.float64)
+    >>> dzdx, dzdy = surface_gradients(z, 0.5)
+    >>> lhs = (dzdx * gx + dzdy * gy).sum()
+    >>> bool(torch.isclose(lhs, (z * surface_gradients_transpose(gx, gy, 0.5)).sum()))
+    True
+    """
+    along_y = _central_transpose(gy.transpose(-1, -2)).transpose(-1, -2)
+    return (_central_transpose(gx) + along_y) / float(pixel_size)
+
+
+def _central_transpose(g: torch.Tensor) -> torch.Tensor:
+    """Transpose of ``torch.gradient`` along the last dimension (spacing 1, one-sided ends)."""
+    edge = torch.zeros_like(g[..., :1])
+    p = F.pad(torch.cat([edge, 0.5 * g[..., 1:-1], edge], -1), (1, 1))
+    out = p[..., :-2] - p[..., 2:]
+    out[..., 0] -= g[..., 0]
+    out[..., 1] += g[..., 0]
+    out[..., -1] += g[..., -1]
+    out[..., -2] -= g[..., -1]
+    return out
+
+
 def remove_plane(z: torch.Tensor) -> torch.Tensor:
     """(T, C, H, W) fields minus each one's least-squares plane ``a + b x + c y``.
 

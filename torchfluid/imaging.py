@@ -202,6 +202,23 @@ def lambert_cosine(dzdx: torch.Tensor, dzdy: torch.Tensor, light: Light) -> torc
     return (lz - lx * dzdx - ly * dzdy) * torch.rsqrt(1.0 + dzdx * dzdx + dzdy * dzdy)
 
 
+def lambert_cosine_and_derivatives(
+    dzdx: torch.Tensor, dzdy: torch.Tensor, light: Light
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`lambert_cosine` and its derivatives with respect to ``dz/dx`` and ``dz/dy``.
+
+    >>> p = torch.tensor(0.3, requires_grad=True)
+    >>> c, dc_dp, _ = lambert_cosine_and_derivatives(p, torch.tensor(-0.2), Light(30.0, 40.0))
+    >>> bool(torch.isclose(torch.autograd.grad(c, p)[0], dc_dp))
+    True
+    """
+    lx, ly, lz = light.direction()
+    inv_norm = torch.rsqrt(1.0 + dzdx * dzdx + dzdy * dzdy)
+    cosine = (lz - lx * dzdx - ly * dzdy) * inv_norm
+    return (cosine, -(lx + cosine * dzdx * inv_norm) * inv_norm,
+            -(ly + cosine * dzdy * inv_norm) * inv_norm)
+
+
 def check_frames(frames: torch.Tensor) -> None:
     """Raise TypeError/ValueError unless ``frames`` is a (T, 1, H, W) float tensor, H, W >= 2."""
     if not isinstance(frames, torch.Tensor):

@@ -19,10 +19,10 @@ from __future__ import annotations
 import torch
 
 from torchfluid.config import Config
-from torchfluid.grid import remove_plane, surface_gradients
+from torchfluid.grid import remove_plane, surface_gradients, surface_gradients_transpose
 from torchfluid.heightfield.pentland import pentland_sfs
 from torchfluid.heightfield.stage import STAGES, HeightFieldStage, ShadingStage, register_stage
-from torchfluid.imaging import ImageModel, Light, check_frames, lambert_cosine
+from torchfluid.imaging import ImageModel, Light, check_frames, lambert_cosine_and_derivatives
 
 
 def lambert_fit_sfs(
@@ -70,8 +70,12 @@ def lambert_fit_sfs(
 def _fit_frame(
     target: torch.Tensor, start: torch.Tensor, light: Light, iterations: int, smoothness: float
 ) -> torch.Tensor:
-    """One frame's heights (1, 1, H, W): L-BFGS on the render misfit from ``start``."""
-    z = start.clone().requires_grad_(True)
+    """One frame's heights (1, 1, H, W): L-BFGS on the render misfit from ``start``.
+
+    The gradient is written out (the chain rule through the shading, then the transpose of the
+    central differences), so an evaluation builds no autograd graph.
+    """
+    z = start.clone()
     opt = torch.optim.LBFGS(
         [z],
         lr=1.0,
@@ -83,16 +87,17 @@ def _fit_frame(
     )
 
     def closure() -> torch.Tensor:
-        opt.zero_grad()
         dx, dy = surface_gradients(z, 1.0)
-        misfit = lambert_cosine(dx, dy, light) - target
+        shading, d_dx, d_dy = lambert_cosine_and_derivatives(dx, dy, light)
+        misfit = shading - target
         loss = (misfit * misfit).sum() + smoothness * (dx * dx + dy * dy).sum()
-        loss.backward()
+        z.grad = surface_gradients_transpose(
+            2 * (misfit * d_dx + smoothness * dx), 2 * (misfit * d_dy + smoothness * dy)
+        )
         return loss
 
-    with torch.enable_grad():
-        opt.step(closure)
-    return z.detach()
+    opt.step(closure)
+    return z
 
 
 class LambertFit(ShadingStage):
