@@ -5,10 +5,10 @@ Every video goes through torchfluid's command line alone, with the light and the
 (``--set``, from OUT/manifest.json) and its ground truth given only to score it (``video.truth``);
 nothing else of the video is known to the run unless ``--camera given`` passes its camera too.
 
-* ``torchfluid heights`` for every stage: the low-frequency field (what the fluid follows), and the
-  whole height field (``heightfield_full_rel``), against
-  the truth, RMSE over the truth's standard deviation, from heights.npz, and the photometric
-  residual where the version reports it;
+* ``torchfluid heights`` for every stage: the low-frequency field (``heightfield_rel``, what the
+  fluid follows) and the whole height field (``heightfield_full_rel``) against the truth, RMSE
+  over the truth's standard deviation, from heights.npz, and the photometric residual where the
+  version reports it;
 * ``torchfluid reconstruct`` for the stages of ``--fluid``: the fluid surface against the truth
   (``surface_rmse_rel``), sized as the config sizes it (``--spacing-bounds`` caps
   ``fluid.spacing_bounds`` for quicker runs: a short chop then gets too few particles).
