@@ -7,7 +7,7 @@ import torch
 
 from torchfluid.config import ShadingConfig, load_config
 from torchfluid.errors import ConfigError
-from torchfluid.grid import surface_gradients, surface_gradients_transpose
+from torchfluid.grid import surface_gradients
 from torchfluid.imaging import (
     OVERBRIGHT_REFLECTANCE,
     ImageModel,
@@ -17,7 +17,6 @@ from torchfluid.imaging import (
     encode_tone,
     input_pixel_size,
     lambert_cosine,
-    lambert_cosine_and_derivatives,
 )
 
 
@@ -136,22 +135,3 @@ def test_the_tone_curve_round_trips(gamma):
     assert torch.allclose(decode_tone(encode_tone(x, gamma), gamma), x, atol=1e-6)
     if gamma == "srgb":  # the standard's own numbers: linear 0.5 is stored as 0.7354
         assert float(encode_tone(torch.tensor(0.5), "srgb")) == pytest.approx(0.7354, abs=1e-4)
-
-
-@pytest.mark.parametrize("shape", [(2, 2), (2, 7), (6, 5)])
-def test_the_render_fits_closed_form_gradient_is_autograds(shape):
-    """lambert_fit's gradient: the shading's derivatives, then the transpose of the central
-    differences, against autograd through lambert_cosine and surface_gradients."""
-    torch.manual_seed(0)
-    z = torch.randn(1, 1, *shape, dtype=torch.float64, requires_grad=True)
-    target = torch.rand_like(z)
-    light = Light(200.0, 35.0)
-    dx, dy = surface_gradients(z, 0.25)
-    loss = ((lambert_cosine(dx, dy, light) - target) ** 2).sum()
-    (expected,) = torch.autograd.grad(loss, z)
-    with torch.no_grad():
-        shading, d_dx, d_dy = lambert_cosine_and_derivatives(dx, dy, light)
-        torch.testing.assert_close(shading, lambert_cosine(dx, dy, light))
-        misfit = 2 * (shading - target)
-        got = surface_gradients_transpose(misfit * d_dx, misfit * d_dy, 0.25)
-    torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-12)

@@ -223,18 +223,22 @@ def surface_gradients_transpose(
     >>> bool(torch.isclose(lhs, (z * surface_gradients_transpose(gx, gy, 0.5)).sum()))
     True
     """
+    if gx.shape != gy.shape or gx.ndim < 2 or min(gx.shape[-2:]) < 2:
+        raise ValueError(f"gx, gy must be two (..., H, W) tensors of one shape with H, W >= 2, "
+                         f"got {tuple(gx.shape)} and {tuple(gy.shape)}")
     along_y = _central_transpose(gy.transpose(-1, -2)).transpose(-1, -2)
     return (_central_transpose(gx) + along_y) / float(pixel_size)
 
 
 def _central_transpose(g: torch.Tensor) -> torch.Tensor:
     """Transpose of ``torch.gradient`` along the last dimension (spacing 1, one-sided ends)."""
-    edge = torch.zeros_like(g[..., :1])
-    p = F.pad(torch.cat([edge, 0.5 * g[..., 1:-1], edge], -1), (1, 1))
-    out = p[..., :-2] - p[..., 2:]
+    out = torch.zeros_like(g)
+    inner = 0.5 * g[..., 1:-1]  # (z[j+1] - z[j-1]) / 2 at j = 1 .. n-2
+    out[..., 2:] += inner
+    out[..., :-2] -= inner
+    out[..., 1] += g[..., 0]  # z[1] - z[0]
     out[..., 0] -= g[..., 0]
-    out[..., 1] += g[..., 0]
-    out[..., -1] += g[..., -1]
+    out[..., -1] += g[..., -1]  # z[n-1] - z[n-2]
     out[..., -2] -= g[..., -1]
     return out
 

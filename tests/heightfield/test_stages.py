@@ -7,6 +7,7 @@ import torch
 
 from torchfluid.config import load_config
 from torchfluid.errors import ConfigError
+from torchfluid.grid import surface_gradients
 from torchfluid.heightfield import (
     CLASSICAL_STAGES,
     STAGES,
@@ -16,7 +17,8 @@ from torchfluid.heightfield import (
     register_stage,
     stage_warnings,
 )
-from torchfluid.imaging import ImageModel, Light
+from torchfluid.heightfield.lambert_fit import render_misfit
+from torchfluid.imaging import ImageModel, Light, lambert_cosine
 from torchfluid.metrics import fit_heights
 from torchfluid.scenes import build_scene
 
@@ -100,13 +102,24 @@ def test_fit_heights_scale_offset_and_sign():
 
 def test_lambert_fit_heights_of_a_frame_do_not_depend_on_its_chunk():
     cfg, frames, _ = scene_chunk("gentle_waves", 45.0, frames=3)
-    cfg = dataclasses.replace(cfg, heightfield=dataclasses.replace(
-        cfg.heightfield, stage="lambert_fit", fit_iterations=20))
-    stage = build_stage(cfg)
+    stage = build_stage(dataclasses.replace(
+        cfg, heightfield=dataclasses.replace(cfg.heightfield, stage="lambert_fit")))
     together = stage(frames)
     alone = torch.cat([stage(frames[k : k + 1]) for k in range(3)])
-    # the Pentland start's batched FFT rounds differently; the fit only amplifies that
-    assert (together - alone).abs().max() < 1e-3 * together.std()
+    assert torch.equal(together, alone)
+
+
+@pytest.mark.parametrize("shape", [(2, 2), (2, 7), (6, 5)])
+def test_the_render_fits_closed_form_gradient_is_autograds(shape):
+    torch.manual_seed(0)
+    z = torch.randn(2, 1, *shape, dtype=torch.float64, requires_grad=True)
+    target = torch.rand_like(z)
+    light = Light(200.0, 35.0)
+    loss, grad = render_misfit(z.detach(), target, light, smoothness=0.3)
+    dx, dy = surface_gradients(z, 1.0)
+    expected = ((lambert_cosine(dx, dy, light) - target) ** 2).sum() + 0.3 * (dx**2 + dy**2).sum()
+    torch.testing.assert_close(loss, expected.detach(), rtol=1e-12, atol=0)
+    torch.testing.assert_close(grad, torch.autograd.grad(expected, z)[0], rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.cuda

@@ -36,16 +36,17 @@ def lambert_fit_sfs(
 ) -> torch.Tensor:
     """Heights (T, 1, H, W) in pixel units fitted to reflectance images (T, 1, H, W).
 
-    Each frame is fitted alone, so a frame's heights do not depend on the frames beside it in
-    a chunk.
+    Each frame is fitted alone, from its own start, so a frame's heights are the same whatever
+    frames share its chunk (the fit does not converge in the directions the image cannot see,
+    so where it stops there depends on every rounding on its way).
 
     Args:
         reflectance: ``R = n . l`` per pixel.
         light: the light.
-        iterations: L-BFGS iterations per frame.
+        iterations: the most L-BFGS iterations a frame (the fit runs them out).
         smoothness: weight of the slope penalty.
         regularization: Tikhonov weight of the Pentland start.
-        init: start heights (pixel units) instead of the Pentland solution.
+        init: (T, 1, H, W) start heights (pixel units) instead of the Pentland solution.
         plane: the reflectance is absolute, so the frames' mean slope (a plane) can be fitted;
             with ``False`` the fitted heights' least-squares plane is removed.
 
@@ -55,26 +56,53 @@ def lambert_fit_sfs(
     check_frames(reflectance)
     if iterations < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations}")
+    if init is not None and init.shape != reflectance.shape:
+        raise ValueError(
+            f"init {tuple(init.shape)} must have the reflectance's shape {tuple(reflectance.shape)}"
+        )
     target = reflectance.detach()
-    start = (
-        pentland_sfs(target, light, regularization, plane=plane) if init is None
-        else init.detach()
-    )
-    z = torch.cat([
-        _fit_frame(target[k : k + 1], start[k : k + 1], light, iterations, smoothness)
-        for k in range(target.shape[0])
-    ])
+    fitted = []
+    for k in range(target.shape[0]):
+        frame = target[k : k + 1]
+        start = (
+            pentland_sfs(frame, light, regularization, plane=plane) if init is None
+            else init[k : k + 1].detach().to(target)
+        )
+        fitted.append(_fit_frame(frame, start, light, iterations, smoothness))
+    z = torch.cat(fitted) if fitted else torch.zeros_like(target)
     return z if plane else remove_plane(z)
+
+
+def render_misfit(
+    z: torch.Tensor, target: torch.Tensor, light: Light, smoothness: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The fit's objective ``sum (n(z) . l - R)^2 + smoothness sum |grad z|^2`` of heights
+    (T, 1, H, W) and its gradient with respect to ``z``, in closed form: the shading's
+    derivatives, then the transpose of the central differences. No autograd graph is built.
+
+    >>> from torchfluid.imaging import lambert_cosine
+    >>> z = torch.randn(1, 1, 8, 6, dtype=torch.float64, requires_grad=True)
+    >>> target, light = torch.rand(1, 1, 8, 6, dtype=torch.float64), Light(30.0, 40.0)
+    >>> loss, grad = render_misfit(z.detach(), target, light, 0.1)
+    >>> dx, dy = surface_gradients(z, 1.0)
+    >>> auto = ((lambert_cosine(dx, dy, light) - target) ** 2).sum() + 0.1 * (dx**2 + dy**2).sum()
+    >>> bool(torch.isclose(loss, auto) and torch.allclose(grad, torch.autograd.grad(auto, z)[0]))
+    True
+    """
+    dx, dy = surface_gradients(z, 1.0)
+    shading, d_dx, d_dy = lambert_cosine_and_derivatives(dx, dy, light)
+    misfit = shading - target
+    loss = (misfit * misfit).sum() + smoothness * (dx * dx + dy * dy).sum()
+    grad = surface_gradients_transpose(
+        2 * (misfit * d_dx + smoothness * dx), 2 * (misfit * d_dy + smoothness * dy)
+    )
+    return loss, grad
 
 
 def _fit_frame(
     target: torch.Tensor, start: torch.Tensor, light: Light, iterations: int, smoothness: float
 ) -> torch.Tensor:
-    """One frame's heights (1, 1, H, W): L-BFGS on the render misfit from ``start``.
-
-    The gradient is written out (the chain rule through the shading, then the transpose of the
-    central differences), so an evaluation builds no autograd graph.
-    """
+    """One frame's heights (1, 1, H, W): L-BFGS on :func:`render_misfit` from ``start``."""
     z = start.clone()
     opt = torch.optim.LBFGS(
         [z],
@@ -82,18 +110,13 @@ def _fit_frame(
         max_iter=iterations,
         history_size=10,
         line_search_fn="strong_wolfe",
+        # tolerances this small never stop the fit early: it runs its iterations out
         tolerance_grad=1e-12,
         tolerance_change=1e-14,
     )
 
     def closure() -> torch.Tensor:
-        dx, dy = surface_gradients(z, 1.0)
-        shading, d_dx, d_dy = lambert_cosine_and_derivatives(dx, dy, light)
-        misfit = shading - target
-        loss = (misfit * misfit).sum() + smoothness * (dx * dx + dy * dy).sum()
-        z.grad = surface_gradients_transpose(
-            2 * (misfit * d_dx + smoothness * dx), 2 * (misfit * d_dy + smoothness * dy)
-        )
+        loss, z.grad = render_misfit(z, target, light, smoothness)
         return loss
 
     opt.step(closure)
@@ -106,7 +129,7 @@ class LambertFit(ShadingStage):
     Args:
         model: the light and camera assumed (the scene's); gives the pixel size.
         height_scale: multiplier from pixel units to ``pixel_size`` metres.
-        iterations: L-BFGS iterations per frame.
+        iterations: the most L-BFGS iterations a frame.
         smoothness: weight of the slope penalty.
         regularization: Tikhonov weight of the Pentland start.
         start: a stage whose :meth:`~torchfluid.heightfield.stage.HeightFieldStage.estimate`
