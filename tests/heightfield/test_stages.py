@@ -100,13 +100,36 @@ def test_fit_heights_scale_offset_and_sign():
         fit_heights(truth, truth[:1])
 
 
-def test_lambert_fit_heights_of_a_frame_do_not_depend_on_its_chunk():
+@pytest.mark.parametrize(("fit_start", "periodic"), [
+    ("pentland", True),
+    ("learned", True),
+    ("learned", False),  # walls: the learned start gets the mean slope's plane
+])
+def test_the_render_fits_heights_of_a_frame_do_not_depend_on_its_chunk(fit_start, periodic):
+    """Bit for bit: the fit does not converge in the directions the image cannot see, so a
+    rounding of its start that depends on the batch (a convolution's) would move its heights by
+    about 1 % of their std."""
     cfg, frames, _ = scene_chunk("gentle_waves", 45.0, frames=3)
-    stage = build_stage(dataclasses.replace(
-        cfg, heightfield=dataclasses.replace(cfg.heightfield, stage="lambert_fit")))
+    cfg = dataclasses.replace(
+        cfg, sph=dataclasses.replace(cfg.sph, periodic=periodic),
+        heightfield=dataclasses.replace(cfg.heightfield, stage="lambert_fit", fit_start=fit_start),
+    )
+    stage = build_stage(cfg)
     together = stage(frames)
     alone = torch.cat([stage(frames[k : k + 1]) for k in range(3)])
     assert torch.equal(together, alone)
+
+
+def test_the_learned_stage_frame_by_frame_gives_its_batched_heights_without_a_graph():
+    cfg, frames, _ = scene_chunk("gentle_waves", 45.0, frames=3)
+    stage = build_stage(dataclasses.replace(
+        cfg, heightfield=dataclasses.replace(cfg.heightfield, stage="learned")))
+    batched = stage(frames)
+    stage.frame_by_frame = True
+    each = stage(frames)
+    assert not batched.requires_grad and not each.requires_grad
+    torch.testing.assert_close(each, batched, rtol=0, atol=1e-5 * float(batched.std()))
+    assert torch.equal(each[1:], torch.cat([stage(frames[k : k + 1]) for k in (1, 2)]))
 
 
 @pytest.mark.parametrize("shape", [(2, 2), (2, 7), (6, 5)])

@@ -177,7 +177,10 @@ class LambertFit(ShadingStage):
 @register_stage("lambert_fit")
 def _build_lambert_fit(cfg: Config) -> LambertFit:
     h = cfg.heightfield
-    start = STAGES["learned"](cfg) if h.fit_start == "learned" else None
+    start = None
+    if h.fit_start == "learned":
+        start = STAGES["learned"](cfg)
+        start.frame_by_frame = True  # each frame is fitted alone, so it starts alone too
     return LambertFit(
         ImageModel.from_config(cfg), height_scale=h.height_scale, iterations=h.fit_iterations,
         smoothness=h.fit_smoothness, regularization=h.regularization, start=start,

@@ -323,6 +323,11 @@ class LearnedStage(HeightFieldStage):
         regularization: ``pentland``'s Tikhonov weight, for the linear heights the plane is
             checked against.
         mean_slope: whether the surface can have a mean slope (walls; ``sph.periodic: false``).
+        frame_by_frame: run the network on one frame (its temporal window) at a time, the light
+            given: a convolution's rounding depends on the batch it runs in, so only then is a
+            frame's heights the same bit for bit whatever chunk it comes in. The render fit
+            started from them needs that (it would turn the rounding into a 1 % difference);
+            batches are faster (docs/BENCHMARKS.md, 'lambert_fit').
 
     Raises:
         ValueError: an unknown ``light_input``, or ``given`` without a light.
@@ -332,7 +337,7 @@ class LearnedStage(HeightFieldStage):
         self, network: nn.Module, pixel_size: float, height_scale: float = 1.0,
         light: Light | None = None, light_input: str = "given",
         trained_on: dict[str, Any] | None = None, model: ImageModel | None = None,
-        regularization: float = 0.002, mean_slope: bool = True,
+        regularization: float = 0.002, mean_slope: bool = True, frame_by_frame: bool = False,
     ) -> None:
         super().__init__(pixel_size, height_scale)
         if light_input not in LIGHT_INPUTS:
@@ -353,6 +358,8 @@ class LearnedStage(HeightFieldStage):
         )
         #: (T, 3) the network's light estimate for the frames of the last call, or None.
         self.light_estimate: torch.Tensor | None = None
+        #: see the class doc (Args)
+        self.frame_by_frame = bool(frame_by_frame)
 
     @classmethod
     def from_checkpoint(
@@ -364,38 +371,53 @@ class LearnedStage(HeightFieldStage):
         return cls(ckpt.network, pixel_size, height_scale, light, light_input, ckpt.trained_on,
                    model, regularization, mean_slope)
 
+    @torch.no_grad()  # an inference stage: its heights carry no graph
     def estimate(self, frames: torch.Tensor) -> torch.Tensor:
-        if not self.takes_light:
-            z = self.network(frames)
-        else:
+        if self.takes_light and self.light_input == "estimate":
+            if getattr(self.network, "light_head", None) is None:
+                raise UserError("heightfield.light_input = 'estimate' needs a network with a "
+                                "light head; this checkpoint has none")
             windows = temporal_windows(frames, int(getattr(self.network, "frames", 1)))
-            if self.light_input == "estimate":
-                if getattr(self.network, "light_head", None) is None:
-                    raise UserError("heightfield.light_input = 'estimate' needs a network with a "
-                                    "light head; this checkpoint has none")
-                self.light_estimate, z = self.estimated_light(windows)
-            else:
-                directions = torch.tensor(self.light.direction(), dtype=frames.dtype,
-                                          device=frames.device).expand(frames.shape[0], 3)
-                z = self.network.heights(windows, directions)
+            self.light_estimate, z = self.estimated_light(windows)  # one light for the chunk
+            return self._with_plane(self._checked(z, frames), frames)
+        if self.takes_light:
+            windows = temporal_windows(frames, int(getattr(self.network, "frames", 1)))
+            direction = torch.tensor(self.light.direction(), dtype=frames.dtype,
+                                     device=frames.device)[None]
+        batches = ([slice(k, k + 1) for k in range(frames.shape[0])] if self.frame_by_frame
+                   else [slice(None)])
+        out = []
+        for batch in batches:
+            z = (self.network.heights(windows[batch], direction.expand(len(windows[batch]), 3))
+                 if self.takes_light else self.network(frames[batch]))
+            out.append(self._checked(z, frames[batch]))
+        return self._with_plane(out[0] if len(out) == 1 else torch.cat(out), frames)
+
+    @staticmethod
+    def _checked(z: Any, frames: torch.Tensor) -> torch.Tensor:
         if not isinstance(z, torch.Tensor) or z.shape != frames.shape:
             shape = tuple(z.shape) if isinstance(z, torch.Tensor) else type(z).__name__
             raise UserError(
                 f"the learned network returned {shape} for frames {tuple(frames.shape)}: its "
                 "architecture must map (T, 1, H, W) frames to (T, 1, H, W) heights"
             )
+        return z
+
+    def _with_plane(self, z: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
+        """``z`` with the mean slope the frames' reflectance reads (see the class doc), where the
+        stage adds one."""
         if not (self.adds_plane and self.model is not None):
             return z
         light = (Light.from_direction(self.light_estimate[0].tolist())
                  if self.light_input == "estimate" and self.light_estimate is not None
                  else self.light)
-        if light is not None:
-            shares = self.model.overbright_fraction(frames)
-            z = with_agreed_mean_slope(
-                z, self.model.reflectance(frames), light, self.regularization,
-                None if shares is None else shares <= OVERBRIGHT_WARN_FRACTION,
-            )
-        return z
+        if light is None:
+            return z
+        shares = self.model.overbright_fraction(frames)
+        return with_agreed_mean_slope(
+            z, self.model.reflectance(frames), light, self.regularization,
+            None if shares is None else shares <= OVERBRIGHT_WARN_FRACTION,
+        )
 
     def estimated_light(
         self, windows: torch.Tensor, each: sfs_net.LightEstimate | None = None
