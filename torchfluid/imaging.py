@@ -198,8 +198,15 @@ def lambert_cosine(dzdx: torch.Tensor, dzdy: torch.Tensor, light: Light) -> torc
     >>> round(float(lambert_cosine(torch.tensor(0.0), torch.tensor(0.0), light)), 4)  # cos 60
     0.5
     """
+    return _cosine_and_inverse_norm(dzdx, dzdy, light)[0]
+
+
+def _cosine_and_inverse_norm(
+    dzdx: torch.Tensor, dzdy: torch.Tensor, light: Light
+) -> tuple[torch.Tensor, torch.Tensor]:
     lx, ly, lz = light.direction()
-    return (lz - lx * dzdx - ly * dzdy) * torch.rsqrt(1.0 + dzdx * dzdx + dzdy * dzdy)
+    inv_norm = torch.rsqrt(1.0 + dzdx * dzdx + dzdy * dzdy)
+    return (lz - lx * dzdx - ly * dzdy) * inv_norm, inv_norm
 
 
 def lambert_cosine_and_derivatives(
@@ -212,9 +219,8 @@ def lambert_cosine_and_derivatives(
     >>> bool(torch.isclose(torch.autograd.grad(c, p)[0], dc_dp))
     True
     """
-    lx, ly, lz = light.direction()
-    inv_norm = torch.rsqrt(1.0 + dzdx * dzdx + dzdy * dzdy)
-    cosine = (lz - lx * dzdx - ly * dzdy) * inv_norm
+    lx, ly, _ = light.direction()
+    cosine, inv_norm = _cosine_and_inverse_norm(dzdx, dzdy, light)
     return (cosine, -(lx + cosine * dzdx * inv_norm) * inv_norm,
             -(ly + cosine * dzdy * inv_norm) * inv_norm)
 
