@@ -4,10 +4,11 @@ process (each stage once per round, median of the rounds after a warm-up call):
 
     OMP_NUM_THREADS=1 python scripts/dev/heightfield_speed.py [--rounds 7] [--checkpoint PATH ...]
 
-The stages: `pentland`, the shipped `learned` network with the light given and estimated, and the
-same two rows for every `--checkpoint` (a `learned.pt` of a training run). `torchfluid bench sfs`
-times each stage alone (median of 3); this puts them side by side, so that a ratio between them
-holds on a noisy machine.
+The stages: `pentland`, the shipped `learned` network with the light given and estimated, the
+same two rows for every `--checkpoint` (a `learned.pt` of a training run), and the shipped network
+run one frame at a time (`frame_by_frame`, as `lambert_fit` runs its learned start).
+`torchfluid bench sfs` times each stage alone (median of 3); this puts them side by side, so that
+a ratio between them holds on a noisy machine.
 """
 
 import argparse
@@ -43,6 +44,10 @@ def main() -> None:
     frames = scene.render(scene.heights())
     built = {k: build_stage(load_config(None, [*BASE, *v])) for k, v in
              stages(args.checkpoint).items()}
+    # the network one frame at a time, as lambert_fit's learned start runs it
+    each = build_stage(load_config(None, [*BASE, *stages([])["learned"]]))
+    each.frame_by_frame = True
+    built["learned, frame by frame"] = each
     times: dict[str, list[float]] = {k: [] for k in built}
     with torch.no_grad():
         for stage in built.values():

@@ -31,6 +31,7 @@ import torchfluid.runtime as runtime
 from torchfluid.cli import main
 from torchfluid.config import load_config
 from torchfluid.errors import UserError
+from torchfluid.io.video import read_frames
 from torchfluid.logging import RunLogger
 from torchfluid.memory import MemoryPlanError
 from torchfluid.run import checkpoints, load_checkpoint, reconstruct
@@ -292,7 +293,7 @@ def test_synth_does_not_write_into_a_run_directory(tmp_path, capsys):
 @pytest.mark.slow
 def test_a_failure_after_the_first_frame_leaves_metrics_that_say_why(tmp_path, monkeypatch):
     """The guard gives up in frame 2: the run directory stays, and its metrics.json says failed
-    and why; the two frames before are there."""
+    and why; the two frames before are there, and render.mp4 of them."""
     advance = pipeline.Reconstructor.advance_frame
 
     def diverge_in_frame_2(self, fluid, frame, *args, **kwargs):
@@ -310,6 +311,7 @@ def test_a_failure_after_the_first_frame_leaves_metrics_that_say_why(tmp_path, m
     assert metrics["status"] == "failed" and "SPH diverged at step 99" in metrics["error"]
     assert len(metrics["frames"]) == 2
     assert not (tmp_path / "run" / ".lock").exists()
+    assert read_frames(tmp_path / "run" / "render.mp4").shape[0] == 2
 
 
 @pytest.mark.slow

@@ -17,6 +17,7 @@ simulated scene; nothing for a video).
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -26,6 +27,8 @@ from torch import Tensor
 
 from torchfluid.config import Config
 from torchfluid.errors import VideoError
+
+log = logging.getLogger(__name__)
 
 #: The smallest frame side a run accepts, pixels (the two-scale split and the noise estimate
 #: need a few pixels around each one; ``scene.resolution`` has the same floor).
@@ -157,6 +160,10 @@ def _video_source(cfg: Config) -> Source:
         frame_size=tuple(video.frame_size), pixel_size=float(cfg.video.pixel_size),
         synthetic=False,
     )
+    h, w = info.frame_size
+    # every length follows from it, and a video cannot say it: state what is assumed
+    log.info("%s: %d x %d px at %g m a pixel (video.pixel_size): a %.3g x %.3g m patch",
+             info.input, w, h, info.pixel_size, w * info.pixel_size, h * info.pixel_size)
     truth = None if cfg.video.truth is None else _video_truth(cfg.video, info)
 
     def chunks(size: int, device: torch.device) -> Iterator[Chunk]:

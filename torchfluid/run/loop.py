@@ -16,7 +16,7 @@ Run directory:
   (``output.render_video``), H.264 (:func:`~torchfluid.io.video.write_video`), at most
   ``output.video_max_width`` pixels wide. Each frame is first written as a lossless PNG into
   ``render_frames/``; the video is encoded from them (streamed, one frame in memory) at the end and
-  on Ctrl-C, and ``render_frames/`` is deleted once the run is complete;
+  on Ctrl-C and after an error, and ``render_frames/`` is deleted once the run is complete;
 * ``checkpoints/checkpoint_NNNNN.pt`` - the state after ``NNNNN`` frames
   (:mod:`torchfluid.run.checkpoint`), every ``output.checkpoint_every`` frames, on Ctrl-C and at
   the end;
@@ -391,6 +391,16 @@ class ReconstructionRun:
         if self.cfg.output.render_video:
             self.outputs.video.encode(self.progress.frames_done)
 
+    def encode_video(self) -> None:
+        """render.mp4 of the frames written so far, for a run that failed (resumable, as one
+        stopped): a failure to encode is logged, not raised over the run's own error."""
+        if not self.cfg.output.render_video:
+            return
+        try:
+            self.outputs.video.encode(self.progress.frames_done)
+        except Exception as exc:  # noqa: BLE001 - the run's error is the one to report
+            log.warning("render.mp4 of the frames done could not be written: %s", error_line(exc))
+
     def finish(self) -> dict[str, Any]:
         """End a complete run: render.mp4, final checkpoint, metrics.json, hparams; the summary."""
         self.writer.flush()  # the frames' images, before they are encoded
@@ -606,8 +616,10 @@ def _reconstruct(
         )
         with StopRequest() as stop:
             frames = _chunks_with_fields(rec, plan, first, chunks, run.progress)
-            status = _run_frames(run, frames, stop, stop_after, bar)
-            bar.close()
+            try:
+                status = _run_frames(run, frames, stop, stop_after, bar)
+            finally:  # an error's line then starts a line of its own, after the bar
+                bar.close()
             if status == "complete":
                 run.finish()
             else:
@@ -620,6 +632,8 @@ def _reconstruct(
             run.close(raise_errors=False, discard=status == "aborted")
         if run is not None and run.progress.rows:
             run.write_metrics_now(status, error=error_line(exc))
+            if status == "failed":
+                run.encode_video()
         elif not resume:
             directory.discard()  # nothing reconstructed: leave nothing behind
         raise
