@@ -142,12 +142,16 @@ def open_source(cfg: Config) -> Source:
         ConfigError: the scene kind is unknown or its settings are inconsistent.
     """
     source = _video_source(cfg) if cfg.video.path is not None else _scene_source(cfg)
-    h, w = source.info.frame_size
+    info = source.info
+    h, w = info.frame_size
     if min(h, w) < MIN_FRAME_SIDE:
         raise VideoError(
-            f"{source.info.input}: frames of {h}x{w} (HxW) pixels are too small; at least "
+            f"{info.input}: frames of {h}x{w} (HxW) pixels are too small; at least "
             f"{MIN_FRAME_SIDE}x{MIN_FRAME_SIDE} are needed (video.resize can enlarge them)"
         )
+    if not info.synthetic:  # every length follows from it, and a video cannot say it
+        log.info("%s: %d x %d px at %g m a pixel (video.pixel_size): a %.3g x %.3g m patch",
+                 info.input, w, h, info.pixel_size, w * info.pixel_size, h * info.pixel_size)
     return source
 
 
@@ -160,10 +164,6 @@ def _video_source(cfg: Config) -> Source:
         frame_size=tuple(video.frame_size), pixel_size=float(cfg.video.pixel_size),
         synthetic=False,
     )
-    h, w = info.frame_size
-    # every length follows from it, and a video cannot say it: state what is assumed
-    log.info("%s: %d x %d px at %g m a pixel (video.pixel_size): a %.3g x %.3g m patch",
-             info.input, w, h, info.pixel_size, w * info.pixel_size, h * info.pixel_size)
     truth = None if cfg.video.truth is None else _video_truth(cfg.video, info)
 
     def chunks(size: int, device: torch.device) -> Iterator[Chunk]:

@@ -632,7 +632,7 @@ def _reconstruct(
             run.close(raise_errors=False, discard=status == "aborted")
         if run is not None and run.progress.rows:
             run.write_metrics_now(status, error=error_line(exc))
-            if status == "failed":
+            if status == "failed" and not isinstance(exc, OSError):  # a full disk takes no video
                 run.encode_video()
         elif not resume:
             directory.discard()  # nothing reconstructed: leave nothing behind

@@ -55,6 +55,8 @@ class RenderFrames:
 
     def _frames(self, count: int) -> Iterator[np.ndarray]:
         for k in range(count):
+            if not self.path(k).exists():  # OpenCV would print a warning of its own
+                continue
             bgr = cv2.imread(str(self.path(k)), cv2.IMREAD_COLOR)
             if bgr is not None:
                 yield cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).transpose(2, 0, 1)[None]
