@@ -794,10 +794,6 @@ class Reconstructor:
         Psi steps, or more when the divergence guard had to halve some (the fluid's clock never
         falls behind the video's).
 
-        Every frame starts the solver afresh (no neighbour list carried over), so a frame depends
-        on its start state alone and a run resumed from a checkpoint computes bit for bit what
-        the uninterrupted run does; it costs one neighbour search and one density pass per frame.
-
         With ``guidance.interpolate`` the targets move linearly from ``previous`` to ``targets``
         over the interval; otherwise they jump once, at the frame's start (as in the paper).
         ``trust_heights=False`` (targets held for a bad frame, or heights flagged unreliable, as
