@@ -74,7 +74,7 @@ from torchfluid.mesh import MeshProcess, MeshSettings, SurfaceMesh, reconstruct_
 from torchfluid.render.views import PatchView
 from torchfluid.runtime import CompileChoice, choose_compile
 from torchfluid.sph import compile_available, compile_cache_warm
-from torchfluid.sph.neighbors import minimum_image, neighbor_pairs, wrap_positions
+from torchfluid.sph.neighbors import NeighborList, minimum_image, neighbor_pairs, wrap_positions
 from torchfluid.sph.solver import StepStats, WCSPHSolver, sound_speed
 from torchfluid.sph.state import FluidState
 
@@ -198,6 +198,10 @@ class ReconstructionState:
         fluid_surface: (M,) the surface of ``fluid`` over the target columns as the last frame
             measured it, or None (then measured again). A function of ``fluid``, so a checkpoint
             does not save it: it saves the next frame one surface measurement.
+        neighbors: the fluid+boundary neighbour list the last frame's last step handed on,
+            valid at ``fluid``'s positions, or None (the next frame builds one). The next frame's
+            first step starts from it (:meth:`Reconstructor.advance_frame`) and a checkpoint
+            saves it, so a resumed run starts each frame from what the uninterrupted one does.
     """
 
     fluid: FluidState
@@ -208,6 +212,7 @@ class ReconstructionState:
     frame_previous: Tensor | None = None
     targets_previous: TargetParticles | None = None
     fluid_surface: Tensor | None = None
+    neighbors: NeighborList | None = None
 
     def to_payload(self) -> dict[str, Any]:
         """The state as tensors on the CPU and plain types (``torch.save``, weights-only load)."""
@@ -225,6 +230,7 @@ class ReconstructionState:
             "targets_previous": None if t is None else {
                 "positions": _cpu(t.positions), "velocities": _cpu(t.velocities),
             },
+            "neighbors": None if self.neighbors is None else self.neighbors.to_payload(),
         }
 
     @classmethod
@@ -245,6 +251,8 @@ class ReconstructionState:
             target_offset=float(payload["target_offset"]), frames_done=int(payload["frames_done"]),
             low_previous=on(payload["low_previous"]), frame_previous=on(payload["frame_previous"]),
             targets_previous=targets,
+            neighbors=None if payload["neighbors"] is None
+            else NeighborList.from_payload(payload["neighbors"], device),
         )
 
 
@@ -273,6 +281,8 @@ class FrameResult:
         photometric: how well the fluid's surface (with the high-frequency detail) explains the
             frame (:func:`~torchfluid.heightfield.photometric.photometric_fit`: ``residual``,
             ``psnr``, ``ssim``), or None.
+        neighbors: the neighbour list the last step handed on (valid at ``state``), for the
+            next frame to start from.
     """
 
     frame: int
@@ -287,6 +297,7 @@ class FrameResult:
     signal_to_noise: float | None = None
     notes: tuple[str, ...] = ()
     photometric: dict[str, float] | None = None
+    neighbors: NeighborList | None = None
 
 
 class TargetPairs:
@@ -654,9 +665,11 @@ class Reconstructor:
             if trusted:
                 fluid = self.shape_start(fluid, targets, state.target_offset)
             fluid = self.preroll(fluid, targets)
+        own = fluid is state.fluid  # not moved into its shape before frame 0
         result = self.advance_frame(
             fluid, index, targets, state.target_offset, state.targets_previous,
-            trust_heights=trusted, surface=state.fluid_surface if fluid is state.fluid else None,
+            trust_heights=trusted, surface=state.fluid_surface if own else None,
+            neighbors=state.neighbors if own else None,
         )
         overbright, snr = quality.overbright_fraction(k), quality.snr(k)
         notes = []
@@ -670,7 +683,7 @@ class Reconstructor:
         )
         after = replace(
             state, fluid=result.state, fluid_surface=result.surface, frames_done=index + 1,
-            targets_previous=targets,
+            targets_previous=targets, neighbors=result.neighbors,
             # after a held frame the next one gets V_g = 0 rather than a rate across the gap
             low_previous=fields.low[k] if problem is None else None, frame_previous=frame,
         )
@@ -788,7 +801,7 @@ class Reconstructor:
     def advance_frame(
         self, fluid: FluidState, frame: int, targets: TargetParticles, target_offset: float,
         previous: TargetParticles | None = None, trust_heights: bool = True,
-        surface: Tensor | None = None,
+        surface: Tensor | None = None, neighbors: NeighborList | None = None,
     ) -> FrameResult:
         """Guided steps of ``guidance.dt`` towards ``targets`` until one frame interval has passed:
         Psi steps, or more when the divergence guard had to halve some (the fluid's clock never
@@ -801,11 +814,13 @@ class Reconstructor:
         within the frame; Eq. 2-4 still act. ``surface`` is :meth:`surface` of ``fluid`` when
         the caller has it (the previous frame's result), else it is measured here.
 
-        The frame's first step starts from ``state`` alone (``cache=None``: a new neighbor list)
-        and each later one from the cache its predecessor handed on, so a frame depends on its
-        start state only and a run resumed from a checkpoint (which holds no cache) computes bit
-        for bit what the uninterrupted run does, for one neighbor search and one density pass
-        per frame.
+        The frame's first step starts from ``fluid`` and ``neighbors`` (the list the previous
+        frame's last step handed on, :attr:`ReconstructionState.neighbors`; None: a new list),
+        every table computed afresh from the two
+        (:meth:`~torchfluid.sph.solver.WCSPHSolver.cache_for_list`), and each later step from
+        the cache its predecessor handed on. So a frame depends on ``(fluid, neighbors)`` only,
+        which a checkpoint holds, and a resumed run computes bit for bit what the uninterrupted
+        one does, for one density pass per frame.
         """
         record: list[GuidanceForces] = []
         steps: list[StepStats] = []
@@ -814,7 +829,7 @@ class Reconstructor:
         hook = guidance_hook(targets, self.weights, self.solver, pairs, record, flow)
         interval = self.schedule.frame_interval
         state, start = fluid, fluid.time
-        cache = None
+        cache = None if neighbors is None else self.solver.cache_for_list(fluid, neighbors)
         while state.time - start < interval * (1 - 1e-6):
             dt = min(self.schedule.dt, start + interval - state.time)
             if self.schedule.interpolate and previous is not None:
@@ -825,7 +840,8 @@ class Reconstructor:
             state, cache, stats = self.solver.step(state, cache, dt, hook)
             steps.append(stats)
         return FrameResult(
-            frame, state, targets, self.surface(state), record[0] if record else None, steps
+            frame, state, targets, self.surface(state), record[0] if record else None, steps,
+            neighbors=None if cache is None else cache.neighbors,
         )
 
     def target_surface(self, targets: TargetParticles, target_offset: float) -> Tensor:

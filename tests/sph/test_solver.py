@@ -10,6 +10,7 @@ import torch
 
 from torchfluid.config import SPHConfig
 from torchfluid.errors import SimulationDiverged, UserError
+from torchfluid.sph.neighbors import NeighborList
 from torchfluid.sph.solver import (
     StepCache,
     StepStats,
@@ -301,6 +302,31 @@ def test_a_cache_is_for_its_very_tensors_not_for_equal_values():
     b, cache_b, _ = solver.step(copy, cache, 1e-4)
     assert torch.equal(a.positions, b.positions) and torch.equal(a.densities, b.densities)
     assert cache_b.neighbors is cache_a.neighbors
+
+
+def test_steps_from_a_saved_list_are_the_steps_from_the_list_it_saved():
+    """What a resumed reconstruction relies on: a state and the list a step handed on, saved
+    (to_payload) and loaded into other tensors, start the same steps, bit for bit, as the
+    originals do."""
+    solver, state = small_tank(3)
+    cache = None
+    for _ in range(3):
+        state, cache, _ = solver.step(state, cache, 2e-4)
+    nl = cache.neighbors
+    loaded = NeighborList.from_payload(nl.to_payload(), "cpu")
+    copy = FluidState(state.positions.clone(), state.velocities.clone(), state.time, state.step,
+                      densities=state.densities.clone())
+    runs = []
+    for s, lst in ((state, nl), (copy, loaded)):
+        c = solver.cache_for_list(s, lst)
+        for _ in range(3):
+            s, c, _ = solver.step(s, c, 2e-4)
+        runs.append(s)
+    assert torch.equal(runs[0].positions, runs[1].positions)
+    assert torch.equal(runs[0].velocities, runs[1].velocities)
+    other, other_state = small_tank(3, smoothing_ratio=2.5)
+    with pytest.raises(ValueError, match="does not belong to this solver"):
+        other.cache_for_list(other_state, loaded)
 
 
 def test_the_solver_stores_nothing_between_calls():

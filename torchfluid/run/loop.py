@@ -37,8 +37,9 @@ frames already done (the height fields of the chunk it resumes in are recomputed
 in the first run) and writes into the same directory; TensorBoard drops the first run's events from
 the resume frame on (``purge_step``). The result equals an uninterrupted run's, bit for bit on the
 CPU: the checkpoint holds the whole state that the next frames read
-(:class:`~torchfluid.pipeline.ReconstructionState`, the RNG states, the per-frame rows), and every
-frame starts the solver afresh (:meth:`~torchfluid.pipeline.Reconstructor.advance_frame`).
+(:class:`~torchfluid.pipeline.ReconstructionState` with the neighbour list its frame hands on,
+the RNG states, the per-frame rows), and every frame starts the solver from that state and list
+alone (:meth:`~torchfluid.pipeline.Reconstructor.advance_frame`).
 """
 
 from __future__ import annotations

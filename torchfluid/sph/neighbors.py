@@ -1111,6 +1111,39 @@ class NeighborList:
             return True
         return bool(self.max_displacement(positions) > 0.5 * self.skin)
 
+    def to_payload(self) -> dict[str, Any]:
+        """The list as CPU tensors and plain types (``torch.save``, weights-only load).
+
+        >>> x = torch.rand(30, 3)
+        >>> nl = build_neighbor_list(x, radius=0.3, skin=0.05)
+        >>> again = NeighborList.from_payload(nl.to_payload(), x.device)
+        >>> torch.equal(again.neighbors, nl.neighbors), again.cutoff == nl.cutoff
+        (True, True)
+        """
+        box = None if self.box is None else {
+            "lo": list(self.box.lo), "hi": list(self.box.hi), "periodic": list(self.box.periodic)}
+        tensors = {"neighbors": self.neighbors, "counts": self.counts,
+                   "reference_positions": self.reference_positions,
+                   "static_sources": self.static_sources}
+        return {
+            **{k: None if v is None else v.detach().cpu() for k, v in tensors.items()},
+            "radius": float(self.radius), "skin": float(self.skin), "box": box,
+            "include_self": bool(self.include_self), "capacity": int(self.capacity),
+            "overflowed": bool(self.overflowed), "overflow": str(self.overflow),
+            "capacity_factor": float(self.capacity_factor), "max_count": int(self.max_count),
+            "builds": int(self.builds), "capacity_growths": int(self.capacity_growths),
+        }
+
+    @classmethod
+    def from_payload(cls, payload: dict[str, Any], device: torch.device | str) -> NeighborList:
+        """The list :meth:`to_payload` saved, its tensors on ``device``."""
+        box = payload["box"]
+        tensors = {k: None if payload[k] is None else payload[k].to(device) for k in
+                   ("neighbors", "counts", "reference_positions", "static_sources")}
+        rest = {k: v for k, v in payload.items() if k not in tensors and k != "box"}
+        return cls(**tensors, **rest, box=None if box is None else Box(
+            tuple(box["lo"]), tuple(box["hi"]), tuple(box["periodic"])))
+
 
 def build_neighbor_list(
     positions: Tensor,

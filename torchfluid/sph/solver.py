@@ -138,8 +138,9 @@ class StepCache:
     alone: a new list and every table computed afresh. Both follow the same physics but not the
     same bits: a list built at other positions holds the same pairs within h in another order
     and padding, which changes the rounding of the sums. A stretch of steps that must be
-    reproducible from its start state alone (a resumed run starts from a checkpoint, which holds
-    no cache) therefore starts with ``cache=None``.
+    reproducible from its start (a resumed run starts from a checkpoint, which holds no cache)
+    therefore starts with ``cache=None``, or from :meth:`WCSPHSolver.cache_for_list` of the state
+    and a list that the checkpoint holds too.
 
     A cache belongs to the tensors it was computed from, compared by identity (``is``), not by
     value: ``positions`` for the list and the fields derived at the positions, ``velocities``
@@ -654,6 +655,33 @@ class WCSPHSolver:
             raise RuntimeError("neighbor list overflowed")
         return nl
 
+    def cache_for_list(self, state: FluidState, neighbors: NeighborList) -> StepCache:
+        """A cache at ``state`` from ``neighbors`` alone, the list a step handed on (updated to
+        the state's positions first): every table is computed afresh from it, so a stretch of
+        steps that starts from ``(state, neighbors)`` is reproducible from those two, as one
+        started with ``cache=None`` is from the state, for one density pass instead of a
+        neighbour search as well (a checkpoint holds the list: :mod:`torchfluid.pipeline`).
+
+        Raises:
+            ValueError: ``neighbors`` is not this solver's kind of list (another particle count,
+                radius or boundary).
+        """
+        self._check_state(state)
+        return self._cache_at(state.positions, None, neighbors=self._own_list(neighbors))
+
+    def _own_list(self, nl: NeighborList) -> NeighborList:
+        """``nl`` with this solver's boundary tensor as its static sources (a loaded list holds
+        a copy), after checking that it is one of this solver's lists."""
+        mine, theirs = self.boundary_positions, nl.static_sources
+        same = (nl.radius == self.h and (mine is None) == (theirs is None)
+                and (mine is None or torch.equal(mine, theirs.to(mine))))
+        if not same:
+            raise ValueError(
+                f"a neighbour list of radius {nl.radius:g} and other boundary sources does not "
+                f"belong to this solver (h {self.h:g})"
+            )
+        return nl if theirs is mine else replace(nl, static_sources=mine)
+
     def stable_dt(self, max_speed: float, max_acceleration: float) -> float:
         """The step bound ``min(cfl h' / (c + v_max), force_cfl sqrt(h' / a_max))``.
 
@@ -960,9 +988,11 @@ class WCSPHSolver:
         x_t: Tensor | None = None,
         velocity: tuple[Tensor, Tensor, float] | None = None,
         step_length: float | None = None,
+        neighbors: NeighborList | None = None,
     ) -> StepCache:
         """The cache at positions ``x``: ``base`` itself when it is for ``x``, else the list of
-        ``base`` updated to ``x`` (a new one without ``base``) and the density pass there.
+        ``base`` (or ``neighbors``, without ``base``) updated to ``x`` (a new one without either)
+        and the density pass there.
 
         ``x_t`` is :func:`columns` of ``x`` when the caller has it; ``velocity`` is
         ``(velocities, their columns, their largest speed)`` to record, else those of ``base``
@@ -974,7 +1004,11 @@ class WCSPHSolver:
                 return base
             v, v_t, speed = velocity
             return replace(base, velocities=v, velocity_columns=v_t, max_speed=speed)
-        nl = self.neighbor_list(x, base, step_length)
+        if base is None and neighbors is not None:
+            nl = update_neighbor_list(neighbors, x, compile=self.compile,
+                                      skin=self.skin_for(step_length))
+        else:
+            nl = self.neighbor_list(x, base, step_length)
         if base is not None and base.neighbors is nl:
             nbrs, masses, alphas = base.matrix, base.masses, base.alphas
             pairs = base.boundary_pairs
