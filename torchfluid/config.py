@@ -749,7 +749,10 @@ def _read_yaml_chain(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
     if path.is_dir():
         raise ConfigError(f"config {path} is a folder; give a YAML file")
     if not path.exists():
-        raise ConfigError(f"config file not found: {path}")
+        there = sorted(p.name for p in path.parent.glob("*.y*ml")) if path.parent.is_dir() else []
+        hint = (f"; the YAML files there: {', '.join(there)}" if there
+                else "; give the path of a YAML config file")
+        raise ConfigError(f"config file not found: {path}{hint}")
     if not path.is_file():
         raise ConfigError(f"config {path} is not a regular file; give a YAML file")
     try:
