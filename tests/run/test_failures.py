@@ -408,6 +408,21 @@ def test_two_runs_into_one_directory(tmp_path, capsys):
     assert main(["reconstruct", str(GENTLE), "--out", str(stale), "--set", *TINY]) == 0
 
 
+def test_a_video_run_refused_after_its_input_is_read_is_one_line(tmp_path, capsys):
+    """The log's note of the video's patch waits for the run's own checks: an --out that holds a
+    run still gives one line, for a video as for a scene."""
+    synth = tmp_path / "synth"
+    assert main(["synth", str(GENTLE), "--out", str(synth), "--set", *TINY[:2]]) == 0
+    video = ["--video", str(synth / "frames"), "--set", *TINY, "video.pixel_size=0.0625"]
+    run = tmp_path / "run"
+    assert main(["reconstruct", str(GENTLE), "--out", str(run), *video]) == 0
+    assert "16 x 16 px at 0.0625 m a pixel" in capsys.readouterr().err
+    for command in ("reconstruct", "heights"):
+        assert main([command, str(GENTLE), "--out", str(run), *video]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "holds a run" in err[0], err
+
+
 @pytest.mark.slow
 def test_sigterm_stops_after_the_frame_like_ctrl_c(tmp_path):
     run = tmp_path / "run"

@@ -17,7 +17,6 @@ simulated scene; nothing for a video).
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -27,8 +26,6 @@ from torch import Tensor
 
 from torchfluid.config import Config
 from torchfluid.errors import VideoError
-
-log = logging.getLogger(__name__)
 
 #: The smallest frame side a run accepts, pixels (the two-scale split and the noise estimate
 #: need a few pixels around each one; ``scene.resolution`` has the same floor).
@@ -54,6 +51,19 @@ class SourceInfo:
     frame_size: tuple[int, int]
     pixel_size: float
     synthetic: bool
+
+    def patch_note(self) -> str | None:
+        """The patch a video's frames cover at ``video.pixel_size``, for the run's log (every
+        length follows from it, and a video cannot say it); None for a scene.
+
+        >>> SourceInfo("v.mp4", 10, 25.0, (64, 128), 0.01, False).patch_note()
+        'v.mp4: 128 x 64 px at 0.01 m a pixel (video.pixel_size): a 1.28 x 0.64 m patch'
+        """
+        if self.synthetic:
+            return None
+        h, w = self.frame_size
+        return (f"{self.input}: {w} x {h} px at {self.pixel_size:g} m a pixel (video.pixel_size): "
+                f"a {w * self.pixel_size:.3g} x {h * self.pixel_size:.3g} m patch")
 
     def describe(self) -> dict[str, Any]:
         """Plain types, for metrics.json."""
@@ -142,16 +152,12 @@ def open_source(cfg: Config) -> Source:
         ConfigError: the scene kind is unknown or its settings are inconsistent.
     """
     source = _video_source(cfg) if cfg.video.path is not None else _scene_source(cfg)
-    info = source.info
-    h, w = info.frame_size
+    h, w = source.info.frame_size
     if min(h, w) < MIN_FRAME_SIDE:
         raise VideoError(
-            f"{info.input}: frames of {h}x{w} (HxW) pixels are too small; at least "
+            f"{source.info.input}: frames of {h}x{w} (HxW) pixels are too small; at least "
             f"{MIN_FRAME_SIDE}x{MIN_FRAME_SIDE} are needed (video.resize can enlarge them)"
         )
-    if not info.synthetic:  # every length follows from it, and a video cannot say it
-        log.info("%s: %d x %d px at %g m a pixel (video.pixel_size): a %.3g x %.3g m patch",
-                 info.input, w, h, info.pixel_size, w * info.pixel_size, h * info.pixel_size)
     return source
 
 

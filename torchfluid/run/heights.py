@@ -129,6 +129,9 @@ def _run_heights(
     for warning in warnings:
         log.warning(warning)
     with RunDirectory.create(cfg, out, _holds_heights, resumable=False) as directory:
+        note = source.info.patch_note()
+        if note is not None:  # after the checks: a bad input stays one line
+            log.info(note)
         rows: list[dict[str, Any]] = []
         try:
             seconds = _write_heights(

@@ -580,6 +580,9 @@ def _reconstruct(
         rec, plan = Reconstructor.for_input(
             cfg, source.info, first.frames, device, budget, resumed_compile(cfg, checkpoint)
         )
+        note = source.info.patch_note()
+        if note is not None:  # after the checks: a bad input stays one line
+            log.info(note)
         if plan.sizing != "fixed sizes":
             log.info("fluid sizing: %s", plan.sizing)
         log.info("SPH steps %s (%s)", "compiled" if plan.compiled.enabled else "eager",

@@ -663,8 +663,8 @@ class WCSPHSolver:
         neighbour search as well (a checkpoint holds the list: :mod:`torchfluid.pipeline`).
 
         Raises:
-            ValueError: ``neighbors`` is not this solver's kind of list (another particle count,
-                radius or boundary).
+            ValueError: ``neighbors`` is not one of this solver's lists (another radius or
+                boundary; a list of another particle count is rebuilt).
         """
         self._check_state(state)
         return self._cache_at(state.positions, None, neighbors=self._own_list(neighbors))
