@@ -207,6 +207,18 @@ def test_resume_equals_uninterrupted(config_file, straight, tmp_path):
     assert (run / "metrics.json").stat().st_mtime_ns == mtime
 
 
+def test_a_stopped_run_renders_what_the_uninterrupted_one_does(config_file, tmp_path):
+    """Without render.mp4 only image frames are rendered from above: a run stopped after frame 1
+    (not an image frame) must not render it as its last, or its resume's rows (psnr, ssim) would
+    differ from an uninterrupted run's there."""
+    cfg = load_config(config_file, ["output.render_video=false", "output.meshes=false"])
+    whole = reconstruct(cfg, tmp_path / "whole", progress=False)
+    run = reconstruct(cfg, tmp_path / "run", progress=False, stop_after=2)
+    assert _rows(run)[1]["psnr_low"] is None  # frame 1: no top view
+    reconstruct(cfg, run, progress=False, resume=True)
+    assert _rows(run) == _rows(whole)
+
+
 #: Runs the CLI in a subprocess that SIGKILLs itself while writing frame 3, after the checkpoint
 #: of frames 0-1 and after frame 2 was logged: a resume must recompute and re-log frame 2.
 KILLED_RUN = """

@@ -251,7 +251,9 @@ class ReconstructionRun:
         run_dir: the run directory.
         source: the input.
         progress: where the run stands (fresh after settling, or a checkpoint's).
-        last_frame: the index of the run's last frame (its images are logged).
+        last_frame: the index of the input's last frame, whose images are logged (None: not
+            known). A run stopped early logs no images at its own last frame, as the
+            uninterrupted run does not: the resumed run then gives the same rows.
     """
 
     def __init__(
@@ -606,9 +608,9 @@ def _reconstruct(
             start = RunProgress(state, settle_seconds=time.perf_counter() - t0)
         start.threads = choice.as_dict()
         start.compiled = plan.compiled.as_dict()
+        # the input's last frame, not stop_after's: a stopped run then renders and logs what the
+        # uninterrupted one does, and its resume gives the same rows
         count = source.info.frames  # None where a video does not say
-        if stop_after is not None:
-            count = stop_after if count is None else min(count, stop_after)
         last = None if count is None else count - 1
         run = ReconstructionRun(cfg, rec, plan, directory.path, source, start, last)
         if checkpoint is None:

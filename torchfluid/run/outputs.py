@@ -100,7 +100,7 @@ class FrameOutputs:
         run_dir: the run directory.
         logger: the run's TensorBoard logger.
         fps: the input's frame rate (render.mp4).
-        last_frame: the index of the run's last frame (None: not known).
+        last_frame: the index of the input's last frame (None: not known).
     """
 
     def __init__(
