@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import av
@@ -26,7 +27,7 @@ import torchfluid.run.outputs as outputs
 from torchfluid.cli import main
 from torchfluid.config import load_config
 from torchfluid.io.ply import read_ply
-from torchfluid.pipeline import Reconstructor
+from torchfluid.pipeline import ReconstructionState, Reconstructor
 from torchfluid.render.views import CAPTION_HEIGHT, PANEL_SIZE
 from torchfluid.run import checkpoints, load_checkpoint, reconstruct
 
@@ -217,6 +218,31 @@ def test_a_stopped_run_renders_what_the_uninterrupted_one_does(config_file, tmp_
     assert _rows(run)[1]["psnr_low"] is None  # frame 1: no top view
     reconstruct(cfg, run, progress=False, resume=True)
     assert _rows(run) == _rows(whole)
+
+
+@pytest.mark.parametrize("solver", ["wcsph", "dfsph"])
+def test_a_resume_starts_from_the_saved_neighbour_list(solver, tmp_path, monkeypatch):
+    """The list a frame hands on is in the checkpoint, and the resumed run starts from it: its
+    fluid equals the uninterrupted run's to the bit, where a resume without it does not (a size
+    at which the list's order shows in the sums)."""
+    cfg = load_config(None, [
+        "scene.resolution=32", "scene.frames=4", "fluid.spacing=0.0625", "fluid.depth=0.25",
+        "guidance.settle_time=0.05", "video.chunk_size=3", "output.image_every=0",
+        "output.points_every=0", "output.render_video=false", "output.meshes=false",
+        "output.particles=false", f"sph.solver={solver}", "sph.periodic=false",
+    ])
+    whole = _final_state(reconstruct(cfg, tmp_path / "whole", progress=False))["positions"]
+
+    def resumed(name: str) -> torch.Tensor:
+        run = reconstruct(cfg, tmp_path / name, progress=False, stop_after=2)
+        reconstruct(cfg, run, progress=False, resume=True)
+        return _final_state(run)["positions"]
+
+    assert torch.equal(resumed("run"), whole)
+    load = ReconstructionState.from_payload
+    monkeypatch.setattr(ReconstructionState, "from_payload", classmethod(
+        lambda cls, payload, device: replace(load(payload, device), neighbors=None)))
+    assert not torch.equal(resumed("without_list"), whole)
 
 
 #: Runs the CLI in a subprocess that SIGKILLs itself while writing frame 3, after the checkpoint
