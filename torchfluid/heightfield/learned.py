@@ -373,23 +373,23 @@ class LearnedStage(HeightFieldStage):
 
     @torch.no_grad()  # an inference stage: its heights carry no graph
     def estimate(self, frames: torch.Tensor) -> torch.Tensor:
+        windows = (temporal_windows(frames, int(getattr(self.network, "frames", 1)))
+                   if self.takes_light else frames)
         if self.takes_light and self.light_input == "estimate":
             if getattr(self.network, "light_head", None) is None:
                 raise UserError("heightfield.light_input = 'estimate' needs a network with a "
                                 "light head; this checkpoint has none")
-            windows = temporal_windows(frames, int(getattr(self.network, "frames", 1)))
             self.light_estimate, z = self.estimated_light(windows)  # one light for the chunk
             return self._with_plane(self._checked(z, frames), frames)
-        if self.takes_light:
-            windows = temporal_windows(frames, int(getattr(self.network, "frames", 1)))
-            direction = torch.tensor(self.light.direction(), dtype=frames.dtype,
-                                     device=frames.device)[None]
+        direction = (torch.tensor(self.light.direction(), dtype=frames.dtype,
+                                  device=frames.device)[None] if self.takes_light else None)
         batches = ([slice(k, k + 1) for k in range(frames.shape[0])] if self.frame_by_frame
                    else [slice(None)])
         out = []
         for batch in batches:
-            z = (self.network.heights(windows[batch], direction.expand(len(windows[batch]), 3))
-                 if self.takes_light else self.network(frames[batch]))
+            part = windows[batch]
+            z = (self.network(part) if direction is None
+                 else self.network.heights(part, direction.expand(part.shape[0], 3)))
             out.append(self._checked(z, frames[batch]))
         return self._with_plane(out[0] if len(out) == 1 else torch.cat(out), frames)
 

@@ -673,6 +673,8 @@ class WCSPHSolver:
         """``nl`` with this solver's boundary tensor as its static sources (a loaded list holds
         a copy), after checking that it is one of this solver's lists."""
         mine, theirs = self.boundary_positions, nl.static_sources
+        if theirs is mine and nl.radius == self.h:  # the list a step of this solver handed on
+            return nl
         same = (nl.radius == self.h and (mine is None) == (theirs is None)
                 and (mine is None or torch.equal(mine, theirs.to(mine))))
         if not same:
@@ -680,7 +682,7 @@ class WCSPHSolver:
                 f"a neighbour list of radius {nl.radius:g} and other boundary sources does not "
                 f"belong to this solver (h {self.h:g})"
             )
-        return nl if theirs is mine else replace(nl, static_sources=mine)
+        return replace(nl, static_sources=mine)
 
     def stable_dt(self, max_speed: float, max_acceleration: float) -> float:
         """The step bound ``min(cfl h' / (c + v_max), force_cfl sqrt(h' / a_max))``.
