@@ -15,6 +15,7 @@ from torchfluid.guidance.schedule import FrameSchedule, steps_within
 from torchfluid.heightfield.quality import frame_problem, noise_sigma
 from torchfluid.pipeline import Reconstructor, acoustic_step, settle_step
 from torchfluid.run import reconstruct
+from torchfluid.run.summary import frame_metrics
 from torchfluid.runtime import read_json
 from torchfluid.sph.solver import WCSPHSolver
 
@@ -71,13 +72,14 @@ def test_a_frame_covers_its_interval_even_when_the_guard_halves_steps(settled):
     _, start_state = settled
     rec = Reconstructor(tiny_config("guidance.dt=0.005"), (PIXELS, PIXELS), EXTENT / PIXELS,
                         25.0, torch.device("cpu"))
-    offset = start_state.target_offset
+    offset, level = start_state.target_offset, start_state.still_level
     state = rec.solver.initial_state(start_state.fluid.positions)
     rollbacks, previous = 0, None
     for frame in range(10):
         low = standing_wave(0.012, (frame + 1) / 25.0, 0.4)
         start = state.time
-        result = rec.advance_frame(state, frame, rec.targets(low, previous, offset), offset)
+        targets = rec.targets(low, previous, offset, level)
+        result = rec.advance_frame(state, frame, targets, offset)
         state, previous = result.state, low
         rollbacks += sum(s.rollbacks for s in result.steps)
         assert state.time - start == pytest.approx(0.04, abs=1e-9)
@@ -102,6 +104,39 @@ def test_settled_block_is_at_rest_at_the_rest_level(settled):
     assert surface.mean().item() == pytest.approx(0.0, abs=0.1 * rec.block.spacing)
     # Eq. 3's coverage reaches 1 about a quarter of h below the surface.
     assert 0.1 * rec.block.h < start.target_offset < 0.6 * rec.block.h
+
+
+def test_the_still_level_is_the_rest_level_less_the_hydrostatic_compression():
+    """A block 0.4 m deep settles under its own weight: with the Tait fluid's sound speed c its
+    density rises by g z / c^2 at depth z, so its surface drops by g H^2 / (2 c^2) (1.0 mm
+    here). The measured still level is that drop below the nominal rest level, to the surface
+    measurement's rounding on the lattice (0.17 mm here: 1.16x)."""
+    cfg = load_config(None, ["sph.periodic=true", "fluid.spacing=0.05", "fluid.depth=0.4",
+                             "guidance.settle_time=0.5"])
+    rec = Reconstructor(cfg, (16, 16), 0.4 / 16, 25.0, torch.device("cpu"))
+    start = rec.start()
+    depth, c = rec.block.depth, rec.solver.sound_speed
+    drop = rec.block.rest_level - start.still_level
+    assert drop == pytest.approx(rec.cfg.sph.gravity * depth**2 / (2 * c**2), rel=0.25)
+    assert start.still_level == pytest.approx(rec.surface(start.fluid).mean().item())
+
+
+@pytest.mark.slow
+def test_heights_are_reckoned_from_the_still_level(settled):
+    """Flat water asks for the settled fluid's own level and scores zero there, though the
+    fluid lies below the nominal rest level (targets reckoned from that level pulled the
+    whole surface against the fluid's volume, and the surface was scored that much low)."""
+    rec, start = settled
+    offset, level = start.target_offset, start.still_level
+    flat = torch.zeros(1, PIXELS, PIXELS)
+    targets = rec.targets(flat, None, offset, level)
+    assert rec.target_surface(targets, offset).mean().item() == pytest.approx(level, abs=1e-7)
+    result = rec.advance_frame(start.fluid, 0, targets, offset)
+    row = frame_metrics(rec, result, offset, level, flat, flat, None, start.static_positions)
+    drop = rec.block.rest_level - level
+    assert drop > 2e-4  # 0.36 mm
+    assert row["surface_rmse"] < 0.5 * drop
+    assert row["surface_to_target_rmse"] < 0.5 * drop
 
 
 @pytest.mark.slow
@@ -148,8 +183,8 @@ def test_the_settle_makes_up_a_step_the_guard_halved():
 @pytest.mark.slow
 def test_each_frame_takes_psi_steps(settled):
     rec, start = settled
-    state, offset = start.fluid, start.target_offset
-    targets = rec.targets(torch.zeros(1, PIXELS, PIXELS), None, offset)
+    state, offset, level = start.fluid, start.target_offset, start.still_level
+    targets = rec.targets(torch.zeros(1, PIXELS, PIXELS), None, offset, level)
     result = rec.advance_frame(state, 0, targets, offset)
     psi = rec.schedule.steps_per_frame
     assert psi == steps_within(0.04, acoustic_step(rec.cfg, rec.block))  # guidance.dt: auto
@@ -162,13 +197,13 @@ def test_each_frame_takes_psi_steps(settled):
 def test_surface_follows_a_moving_standing_wave(settled):
     """Targets rise and fall as a standing wave; the fluid surface must follow them."""
     rec, start = settled
-    state, offset = start.fluid, start.target_offset
+    state, offset, level = start.fluid, start.target_offset, start.still_level
     amplitude, period = 0.012, 0.4  # about half a spacing, 10 frames per period
     previous = None
     errors, signal = [], []
     for frame in range(10):
         low = standing_wave(amplitude, (frame + 1) / 25.0, period)
-        targets = rec.targets(low, previous, offset)
+        targets = rec.targets(low, previous, offset, level)
         result = rec.advance_frame(state, frame, targets, offset)
         state, previous = result.state, low
         goal = rec.target_surface(targets, offset)
@@ -188,9 +223,9 @@ def test_preroll_starts_the_fluid_in_frame_0s_shape(settled):
     settled_rec, start = settled
     rec = Reconstructor(tiny_config("guidance.preroll_time=0.2"), (PIXELS, PIXELS),
                         EXTENT / PIXELS, 25.0, torch.device("cpu"))
-    offset = start.target_offset
+    offset, level = start.target_offset, start.still_level
     state = rec.solver.initial_state(start.fluid.positions).replace(time=-0.04, step=0)
-    targets = rec.targets(standing_wave(0.012, 0.1, 0.4), None, offset)  # the crest of the wave
+    targets = rec.targets(standing_wave(0.012, 0.1, 0.4), None, offset, level)  # its crest
     goal = rec.target_surface(targets, offset)
     before = (rec.surface(state) - goal).pow(2).mean().sqrt().item()
     rolled = rec.preroll(state, targets)
@@ -207,9 +242,9 @@ def test_initial_shape_moves_the_fluid_onto_frame_0_without_compressing_it(settl
     frame 0's targets: the surface reaches them, no particle is compressed, and the velocities
     and the clock are left as they were; flat (the paper) leaves the fluid."""
     rec, start = settled
-    offset = start.target_offset
+    offset, level = start.target_offset, start.still_level
     state = start.fluid
-    targets = rec.targets(standing_wave(0.012, 0.1, 0.4), None, offset)  # the crest of the wave
+    targets = rec.targets(standing_wave(0.012, 0.1, 0.4), None, offset, level)  # its crest
     goal = rec.target_surface(targets, offset)
     before = (rec.surface(state) - goal).pow(2).mean().sqrt().item()
     shaped = rec.shape_start(state, targets, offset)
@@ -236,7 +271,7 @@ def test_initial_shape_keeps_a_walled_fluid_inside_its_tank():
     start = rec.start()
     x = (torch.arange(PIXELS) + 0.5) * (EXTENT / PIXELS)
     low = (0.006 * torch.cos(2 * math.pi * x / 0.05)).expand(PIXELS, PIXELS)[None].clone()
-    targets = rec.targets(low, None, start.target_offset)
+    targets = rec.targets(low, None, start.target_offset, start.still_level)
     shaped = rec.shape_start(start.fluid, targets, start.target_offset)
     assert not torch.equal(shaped.positions, start.fluid.positions)
     assert rec.solver.wall_penetration(shaped.positions).item() == 0.0
@@ -254,7 +289,7 @@ def test_unguided_fluid_does_not_follow(settled):
     rec = Reconstructor(cfg, (PIXELS, PIXELS), EXTENT / PIXELS, 25.0, torch.device("cpu"))
     state = rec.solver.initial_state(start.fluid.positions)
     low = standing_wave(0.012, 0.1, 0.4)
-    result = rec.advance_frame(state, 0, rec.targets(low, None, 0.0), 0.0)
+    result = rec.advance_frame(state, 0, rec.targets(low, None, 0.0, 0.0), 0.0)
     goal = result.targets.positions[:, 2]
     assert (result.surface - result.surface.mean()).abs().max().item() < 0.002
     assert (goal - goal.mean()).abs().max().item() > 0.009

@@ -189,6 +189,9 @@ class ReconstructionState:
             material points of Eq. 7 when the ground truth has another particle set).
         target_offset: depth of the targets below the height field, measured on the settled
             fluid (:meth:`Reconstructor.covered_depth`).
+        still_level: z of the settled fluid's mean surface, the level its heights are reckoned
+            from (:meth:`Reconstructor.still_level`): a weakly compressible fluid settles below
+            the block's nominal ``fluid.rest_level`` by its compression under its own weight.
         frames_done: frames reconstructed so far (the next frame's index).
         low_previous: (1, H, W) low field of the last frame done (for V_g), or None after a held
             frame.
@@ -207,6 +210,7 @@ class ReconstructionState:
     fluid: FluidState
     static_positions: Tensor
     target_offset: float
+    still_level: float
     frames_done: int = 0
     low_previous: Tensor | None = None
     frame_previous: Tensor | None = None
@@ -224,6 +228,7 @@ class ReconstructionState:
             },
             "static_positions": _cpu(self.static_positions),
             "target_offset": float(self.target_offset),
+            "still_level": float(self.still_level),
             "frames_done": int(self.frames_done),
             "low_previous": _cpu(self.low_previous),
             "frame_previous": _cpu(self.frame_previous),
@@ -248,7 +253,8 @@ class ReconstructionState:
         targets = None if t is None else TargetParticles(on(t["positions"]), on(t["velocities"]))
         return cls(
             fluid=fluid, static_positions=on(payload["static_positions"]),
-            target_offset=float(payload["target_offset"]), frames_done=int(payload["frames_done"]),
+            target_offset=float(payload["target_offset"]),
+            still_level=float(payload["still_level"]), frames_done=int(payload["frames_done"]),
             low_previous=on(payload["low_previous"]), frame_previous=on(payload["frame_previous"]),
             targets_previous=targets,
             neighbors=None if payload["neighbors"] is None
@@ -618,16 +624,17 @@ class Reconstructor:
     def start(self, positions: Tensor | None = None) -> ReconstructionState:
         """The state before frame 0: the block's lattice settled unguided for
         ``guidance.settle_time``, or the already settled ``positions`` of a simulated ground
-        truth (so that particles match by index); the target offset is measured on it."""
+        truth (so that particles match by index); the target offset and the still level are
+        measured on it."""
         if positions is None:
             x = self.block.lattice(self.device)
             fluid = settle(self.solver, self.solver.initial_state(x), self.cfg.guidance,
                            dt=settle_step(self.cfg, self.block))
         else:
             fluid = self.solver.initial_state(positions.to(self.device, self.solver.dtype))
-        offset = self.covered_depth(fluid)
+        offset, level = self.covered_depth(fluid), self.still_level(fluid)
         fluid = fluid.replace(time=-self.schedule.frame_interval, step=0, densities=fluid.densities)
-        return ReconstructionState(fluid, fluid.positions.clone(), offset)
+        return ReconstructionState(fluid, fluid.positions.clone(), offset, level)
 
     def height_fields(self, frames: Tensor, previous: Tensor | None = None) -> HeightFields:
         """The height fields of a chunk (:class:`HeightFieldPass`)."""
@@ -653,9 +660,13 @@ class Reconstructor:
         index, quality = state.frames_done, fields.quality
         problem = quality.problems[k]
         if problem is None:
-            targets = self.targets(fields.low[k], state.low_previous, state.target_offset)
+            targets = self.targets(
+                fields.low[k], state.low_previous, state.target_offset, state.still_level
+            )
         elif state.targets_previous is None:
-            targets = self.targets(torch.zeros_like(fields.low[k]), None, state.target_offset)
+            targets = self.targets(
+                torch.zeros_like(fields.low[k]), None, state.target_offset, state.still_level
+            )
         else:
             held = state.targets_previous
             targets = TargetParticles(held.positions, torch.zeros_like(held.velocities))
@@ -675,7 +686,7 @@ class Reconstructor:
         notes = []
         if problem is not None:
             notes.append(f"frame {index}: {problem}; previous targets held")
-        fluid = self.pixel_heights(result.surface) + fields.high[k]
+        fluid = self.pixel_heights(result.surface, state.still_level) + fields.high[k]
         fit = photometric_fit(frame[None], fluid[None], self.fields.model).at(0)
         result = replace(
             result, problem=problem, trusted=trusted, overbright_fraction=overbright,
@@ -705,15 +716,26 @@ class Reconstructor:
         )
         return float((self.surface(fluid) - covered).mean())
 
+    def still_level(self, fluid: FluidState) -> float:
+        """z of the mean surface of the settled ``fluid``: the level a height of zero means.
+
+        The fluid can reach no other mean level, since its volume is conserved. It lies below
+        the block's nominal top (``fluid.rest_level``) by the settling's compression, ``g H /
+        (2 c^2)`` of the depth H (0.25 % at ``sph.v_max``'s ten-fold sound speed), which is a
+        sizeable share of gentle waves: targets reckoned from the nominal top would pull the
+        whole surface up against the fluid's volume, and the surface would be scored as low.
+        """
+        return float(self.surface(fluid).mean())
+
     def targets(
-        self, low: Tensor, low_previous: Tensor | None, target_offset: float
+        self, low: Tensor, low_previous: Tensor | None, target_offset: float, still_level: float
     ) -> TargetParticles:
-        """Targets of a frame from its (1, H, W) low field (and the previous frame's), placed
-        ``target_offset`` below it."""
+        """Targets of a frame from its (1, H, W) low field (and the previous frame's), heights
+        above ``still_level``, placed ``target_offset`` below it."""
         prev = None if low_previous is None else low_previous[None]
         return make_targets(
             low[None], prev, self.columns, self.pixel_size,
-            self.block.rest_level - target_offset, self.schedule.frame_interval,
+            still_level - target_offset, self.schedule.frame_interval,
             potential_depth=(
                 self.block.depth if self.cfg.guidance.target_velocity == "potential" else None
             ),
@@ -854,19 +876,20 @@ class Reconstructor:
         measured as the ground truth's (:meth:`~torchfluid.guidance.fluid.FluidBlock.surface`)."""
         return self.block.surface(fluid.positions, self.columns if columns is None else columns)
 
-    def patch_view(self) -> PatchView:
-        """What every view of this input's frames needs (:mod:`torchfluid.render.views`)."""
+    def patch_view(self, still_level: float) -> PatchView:
+        """What every view of this input's frames needs (:mod:`torchfluid.render.views`), the
+        heights reckoned from ``still_level``."""
         cfg = self.cfg
         return PatchView(
-            self.pixel_size, (self.extent_x, self.extent_y), self.block.rest_level,
+            self.pixel_size, (self.extent_x, self.extent_y), still_level,
             cfg.render.radius_scale * self.block.spacing, Light.from_config(cfg.light), cfg.render,
         )
 
-    def pixel_heights(self, surface: Tensor) -> Tensor:
+    def pixel_heights(self, surface: Tensor, still_level: float) -> Tensor:
         """(1, H, W) a surface at the target columns (absolute z, (M,)) on the pixel grid,
-        relative to the rest level: bicubic from the column grid (both cell-centred)."""
+        relative to ``still_level``: bicubic from the column grid (both cell-centred)."""
         ny, nx = self.column_shape
-        grid = (surface - self.block.rest_level).view(1, 1, ny, nx)
+        grid = (surface - still_level).view(1, 1, ny, nx)
         return F.interpolate(grid, size=self.frame_shape, mode="bicubic", align_corners=False)[0]
 
     def at_columns(self, field: Tensor) -> Tensor:

@@ -219,7 +219,7 @@ def guided_run(
         f"guidance.dt={dt}",
     )
     start = rec.start(settled)
-    state, offset = start.fluid, start.target_offset
+    state, offset, level = start.fluid, start.target_offset, start.still_level
     rollbacks, steps, message = 0, 0, ""
     errors: list[float] = []
     previous = None
@@ -227,7 +227,7 @@ def guided_run(
     try:
         for frame in range(block.frames):
             low = standing_wave(block, (frame + 1) / block.fps).to(device)
-            targets = rec.targets(low, previous, offset)
+            targets = rec.targets(low, previous, offset, level)
             result = rec.advance_frame(state, frame, targets, offset)
             state, previous = result.state, low
             rollbacks += sum(s.rollbacks for s in result.steps)

@@ -33,6 +33,7 @@ from torchfluid.io.source import open_source
 from torchfluid.metrics import band_power, lattice_power_db
 from torchfluid.pipeline import Reconstructor
 from torchfluid.render.views import labelled_strip, render_top_view
+from torchfluid.runtime import read_json
 
 SMOOTHINGS = ("bilateral", "curvature", "narrow")
 
@@ -52,7 +53,8 @@ def main(run: Path, figure: Path | None = None) -> None:
     paths = sorted((run / "particles").glob("frame_*.ply"))
     particles = [torch.from_numpy(read_ply(p)["positions"]).float() for p in paths]
     period = rec.block.spacing / rec.pixel_size
-    view = rec.patch_view()
+    summary = read_json(run / "metrics.json")["summary"]
+    view = rec.patch_view(summary.get("still_level", rec.block.rest_level))
     print(f"{run}: {len(paths)} frames, {frame_all.shape[-1]}x{frame_all.shape[-2]} px, "
           f"{particles[0].shape[0]} particles, lattice period {period:.2f} px")
     print("| smoothing | lattice, low | lattice, low + high | PSNR low | PSNR low + high | "

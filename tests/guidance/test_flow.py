@@ -143,12 +143,12 @@ def test_the_flow_alone_carries_the_surface_onto_the_targets(settled_flow):
     """With Eq. 2 and 4 off, w_flow = 40/s brings the settled surface most of the way onto a
     standing wave's crest within a few frames; with it off too the surface stays flat."""
     rec, begin = settled_flow
-    state, offset = begin.fluid, begin.target_offset
+    state, offset, level = begin.fluid, begin.target_offset, begin.still_level
     low = standing_wave(0.012, 0.1, 0.4)  # the crest, held
-    goal = rec.target_surface(rec.targets(low, None, offset), offset)
+    goal = rec.target_surface(rec.targets(low, None, offset, level), offset)
     start = (rec.surface(state) - goal).pow(2).mean().sqrt().item()
     for frame in range(4):
-        result = rec.advance_frame(state, frame, rec.targets(low, None, offset), offset)
+        result = rec.advance_frame(state, frame, rec.targets(low, None, offset, level), offset)
         state = result.state
     after = (result.surface - goal).pow(2).mean().sqrt().item()
     assert after < 0.3 * start
@@ -160,8 +160,8 @@ def test_untrusted_heights_get_no_flow(settled_flow):
     """trust_heights=False (held or over-bright frames) leaves the flow out: the surface stays
     flat."""
     rec, begin = settled_flow
-    state, offset = begin.fluid, begin.target_offset
-    targets = rec.targets(standing_wave(0.012, 0.1, 0.4), None, offset)
+    state, offset, level = begin.fluid, begin.target_offset, begin.still_level
+    targets = rec.targets(standing_wave(0.012, 0.1, 0.4), None, offset, level)
     result = rec.advance_frame(state, 0, targets, offset, trust_heights=False)
     assert (result.surface - result.surface.mean()).abs().max().item() < 0.002
 
@@ -171,5 +171,6 @@ def test_no_flow_when_the_rate_is_zero(settled_flow):
     rec, begin = settled_flow
     off = Reconstructor(tiny_config("guidance.w_flow=0"), (PIXELS, PIXELS), EXTENT / PIXELS,
                         25.0, torch.device("cpu"))
-    targets = rec.targets(torch.zeros(1, PIXELS, PIXELS), None, begin.target_offset)
+    targets = rec.targets(torch.zeros(1, PIXELS, PIXELS), None, begin.target_offset,
+                          begin.still_level)
     assert off.interior_flow(begin.fluid, targets, begin.target_offset) is None

@@ -267,7 +267,7 @@ class ReconstructionRun:
         self.truth = source.truth
         self.progress = progress
         self.clock = StageClock(rec.device)
-        self.view = rec.patch_view()
+        self.view = rec.patch_view(progress.state.still_level)
         # Every run starts a TensorBoard session at its first frame: on resume, TensorBoard drops
         # the earlier attempts' events from that frame on.
         self.logger = RunLogger(run_dir, purge_step=progress.frames_done)
@@ -294,7 +294,8 @@ class ReconstructionRun:
         """
         p, rec = self.progress, self.rec
         frame = chunk.frames[k]
-        offset, static = p.state.target_offset, p.state.static_positions
+        levels = p.state.target_offset, p.state.still_level
+        static = p.state.static_positions
         with self.clock("guided_sph"):
             state, result = rec.reconstruct_frame(p.state, frame, fields, k)
         for text in result.notes:
@@ -302,7 +303,7 @@ class ReconstructionRun:
         p.state = state
         times = {"heightfield": fields.seconds_per_frame, "io": 0.0, **self.clock.take()}
         with self.clock("io"):
-            self.writer.submit(self._finish_frame, chunk, fields, k, result, offset, static,
+            self.writer.submit(self._finish_frame, chunk, fields, k, result, levels, static,
                                times)
             self.write_metrics("in_progress")
             every = self.cfg.output.checkpoint_every
@@ -310,10 +311,11 @@ class ReconstructionRun:
                 self.checkpoint()
 
     def _finish_frame(
-        self, chunk: Chunk, fields: HeightFields, k: int, result: FrameResult, offset: float,
-        static: Tensor, times: dict[str, float],
+        self, chunk: Chunk, fields: HeightFields, k: int, result: FrameResult,
+        levels: tuple[float, float], static: Tensor, times: dict[str, float],
     ) -> None:
-        """A simulated frame's mesh, metrics row, views, files and events (a writer job)."""
+        """A simulated frame's mesh, metrics row, views, files and events (a writer job);
+        ``levels`` are the state's target offset and still level."""
         p, rec, clock = self.progress, self.rec, self.finish_clock
         frame, index = chunk.frames[k], result.frame
         mesh = None
@@ -323,7 +325,7 @@ class ReconstructionRun:
         with clock("metrics"):
             truth_k = None if chunk.heights is None else chunk.heights[k]
             row = frame_metrics(
-                rec, result, offset, truth_k, fields.low[k], self.truth.particles(index), static,
+                rec, result, *levels, truth_k, fields.low[k], self.truth.particles(index), static,
                 self.material, mesh,
             )
         top, perspective = None, None
@@ -363,7 +365,8 @@ class ReconstructionRun:
         """The run's summary over the rows written so far."""
         p = self.progress
         return summarize(
-            self.rec, self.plan, p.rows, p.state.target_offset, p.settle_seconds, p.threads
+            self.rec, self.plan, p.rows, p.state.target_offset, p.state.still_level,
+            p.settle_seconds, p.threads
         )
 
     def latest_row(self) -> dict[str, Any] | None:

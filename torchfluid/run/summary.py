@@ -69,6 +69,7 @@ def frame_metrics(
     rec: Reconstructor,
     result: FrameResult,
     target_offset: float,
+    still_level: float,
     truth: Tensor | None,
     low: Tensor,
     gt_particles: Tensor | None,
@@ -76,7 +77,8 @@ def frame_metrics(
     material: MaterialMatch | None = None,
     mesh: SurfaceMesh | None = None,
 ) -> dict[str, Any]:
-    """The figures of one frame (None where the input gives no ground truth).
+    """The figures of one frame (None where the input gives no ground truth), its heights
+    reckoned from the settled fluid's ``still_level`` (as the ground truth's are from its mean).
 
     Eq. 7 matches particles by index when the reconstruction has the ground truth's particle
     set, and by material point (``material``) otherwise (``depth_matching``: index | material).
@@ -84,7 +86,7 @@ def frame_metrics(
     (``output.meshes``) is scored as the fluid's surface is, at the target columns: its top
     against the ground truth (``mesh_surface_rmse``, over the columns it covers).
     """
-    rest = rec.block.rest_level
+    rest = still_level
     surface = result.surface - rest
     target_z = rec.target_surface(result.targets, target_offset) - rest
     last = result.steps[-1]
@@ -234,7 +236,7 @@ def _mean(rows: list[dict[str, Any]], key: str) -> float | None:
 
 def summarize(
     rec: Reconstructor, plan: InputPlan, rows: list[dict[str, Any]], target_offset: float,
-    settle_seconds: float, threads: dict[str, Any] | None = None,
+    still_level: float, settle_seconds: float, threads: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The run's summary from its frames' rows; ``threads`` is the run's thread choice
     (:class:`~torchfluid.runtime.ThreadChoice` as a dict)."""
@@ -271,6 +273,7 @@ def summarize(
         **rec.describe(),
         "frames": len(rows),
         "target_offset": target_offset,
+        "still_level": still_level,
         "rollbacks": int(sum(r["rollbacks"] for r in rows)),
         "held_frames": quality["held_frames"],
         "overbright_frames": quality["overbright_frames"],

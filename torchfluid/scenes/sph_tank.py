@@ -101,6 +101,8 @@ class SphTankScene(Scene):
         X, Y = pixel_grid(*self.shape, self.pixel_size, dtype=torch.float32)
         pixels = torch.stack([X.reshape(-1), Y.reshape(-1)], dim=1)
         positions, heights = [], []
+        # heights above the settled fluid's mean level, as a reconstruction reckons its own
+        still = b.surface(state.positions, pixels).mean()
         for k in range(self.frames):
             if k > 0:
                 state, cache, _ = solver.advance(
@@ -108,7 +110,7 @@ class SphTankScene(Scene):
                 )
             positions.append(state.positions.clone())
             z = b.surface(state.positions, pixels)
-            heights.append((z - b.rest_level).view(1, *self.shape))
+            heights.append((z - still).view(1, *self.shape))
         self._positions = torch.stack(positions)
         self._heights = torch.stack(heights)
 
