@@ -9,6 +9,7 @@ from torchfluid.config import FluidConfig, SPHConfig, load_config
 from torchfluid.errors import ConfigError
 from torchfluid.guidance.fluid import FluidBlock, block_from_config, coarsest_spacing, make_solver
 from torchfluid.guidance.sizing import choose_size, wavelength_range
+from torchfluid.sph.state import lattice_block
 
 PIXEL = 1 / 128
 
@@ -116,3 +117,28 @@ def test_a_small_open_water_patch_gets_a_spacing_its_searches_can_wrap():
     cfg = load_config(None, ["fluid.spacing=0.1", "fluid.depth=0.2"])
     with pytest.raises(ConfigError, match=f"use fluid.spacing <= {coarsest:.3g} m"):
         block_from_config(cfg, 0.25, 0.25)
+
+
+@pytest.mark.parametrize("extent_x, extent_y", [(1.25, 0.75), (0.75, 1.25), (127 / 128, 93 / 128)])
+def test_a_patch_that_is_not_square_is_tiled_whole_at_the_rest_density(extent_x, extent_y):
+    """The spacing divides the shorter side only: the longer one still takes the target grid's
+    round(extent / spacing) particles, evenly over the whole period (no gap at the seam), and
+    each cell keeps the volume spacing^3, so the block holds the patch's water to its rest level
+    (a 160 x 96 px video's fluid sank 2.5 mm with a column missing at the seam)."""
+    b = FluidBlock.fit(extent_x, extent_y, 0.0343, 0.13, 0.0, 2.0, True)
+    x = b.lattice(dtype=torch.float64)
+    nx, ny, nz = b.counts()
+    assert x.shape[0] == b.particle_count() == nx * ny * nz
+    assert (nx, ny) == (round(extent_x / b.spacing), round(extent_y / b.spacing))
+    for axis, extent, n in ((0, extent_x, nx), (1, extent_y, ny)):
+        ticks = torch.unique(x[:, axis])
+        assert len(ticks) == n
+        assert float(ticks[0] + (extent - ticks[-1])) == pytest.approx(extent / n)  # the seam
+    assert x.shape[0] * b.volume == pytest.approx(extent_x * extent_y * b.depth, rel=1e-12)
+    assert float(x[:, 2].max()) == pytest.approx(-b.lattice_spacings()[2] / 2)
+
+
+def test_a_square_patch_keeps_its_cubic_lattice():
+    b = FluidBlock.fit(1.0, 1.0, 0.03, 0.2, 0.0, 2.0, True)
+    assert b.lattice_spacings() == (b.spacing,) * 3 and b.depth == 7 * b.spacing
+    assert torch.equal(b.lattice(), lattice_block((0.0, 0.0, b.floor), (1.0, 1.0, 1e-9), b.spacing))

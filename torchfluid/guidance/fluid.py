@@ -32,7 +32,11 @@ class FluidBlock:
     rest level.
 
     The spacing is adjusted so that a whole number of particles tiles each side and the depth
-    (periodic sides must tile exactly); ``spacing`` and ``depth`` are the adjusted values.
+    (periodic sides must tile exactly); ``spacing`` and ``depth`` are the adjusted values. A
+    side that ``spacing`` does not divide (the longer side of a patch that is not square) is
+    tiled by ``round(extent / spacing)`` particles, the lattice's cells stretched along it and
+    squeezed vertically to keep the volume ``spacing^3`` of each (:meth:`lattice_spacings`), so
+    that the block is at the rest density and its surface at the rest level.
 
     Attributes:
         extent_x, extent_y: patch size, metres.
@@ -103,7 +107,23 @@ class FluidBlock:
                 f"{max(extent_x, extent_y):.3g} m patch (the frame's pixels times "
                 "video.pixel_size): check video.pixel_size, or fluid.depth"
             )
-        return cls(extent_x, extent_y, s, layers * s, rest_level, smoothing_ratio, periodic)
+        sz = _layer_spacing(extent_x, extent_y, s)
+        return cls(extent_x, extent_y, s, layers * sz, rest_level, smoothing_ratio, periodic)
+
+    def counts(self) -> tuple[int, int, int]:
+        """Particles along x, y and z: ``round(extent / spacing)`` per side (the target grid's
+        cells, :func:`~torchfluid.guidance.targets.target_grid`) and the layers."""
+        sz = _layer_spacing(self.extent_x, self.extent_y, self.spacing)
+        return (max(1, round(self.extent_x / self.spacing)),
+                max(1, round(self.extent_y / self.spacing)), max(1, round(self.depth / sz)))
+
+    def lattice_spacings(self) -> tuple[float, float, float]:
+        """The lattice's steps along x, y and z: each side's extent over its particle count, and
+        the vertical step that keeps a cell's volume ``spacing^3`` (all three ``spacing`` where
+        it divides both sides, a square patch among them)."""
+        nx, ny, _ = self.counts()
+        return (self.extent_x / nx, self.extent_y / ny,
+                _layer_spacing(self.extent_x, self.extent_y, self.spacing))
 
     @property
     def h(self) -> float:
@@ -169,19 +189,35 @@ class FluidBlock:
         )
 
     def particle_count(self) -> int:
-        nx = round(self.extent_x / self.spacing)
-        ny = round(self.extent_y / self.spacing)
-        return nx * ny * round(self.depth / self.spacing)
+        nx, ny, nz = self.counts()
+        return nx * ny * nz
 
     def lattice(self, device=None, dtype=torch.float32) -> Tensor:
-        """(N, 3) particle centres, the top layer half a spacing below the rest level."""
-        return lattice_block(
-            (0.0, 0.0, self.floor),
-            (self.extent_x, self.extent_y, self.rest_level + 1e-9 * self.spacing),
-            self.spacing,
-            device=device,
-            dtype=dtype,
-        )
+        """(N, 3) particle centres tiling the patch and the depth, x varying slowest and z
+        fastest, the top layer half a (vertical) step below the rest level."""
+        sx, sy, sz = self.lattice_spacings()
+        if sx == sy == sz == self.spacing:
+            return lattice_block(
+                (0.0, 0.0, self.floor),
+                (self.extent_x, self.extent_y, self.rest_level + 1e-9 * self.spacing),
+                self.spacing,
+                device=device,
+                dtype=dtype,
+            )
+        axes = [lo + (torch.arange(n, dtype=torch.float64) + 0.5) * step
+                for lo, n, step in zip((0.0, 0.0, self.floor), self.counts(), (sx, sy, sz),
+                                       strict=True)]
+        grid = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 3)
+        return grid.to(device=device, dtype=dtype)
+
+
+def _layer_spacing(extent_x: float, extent_y: float, spacing: float) -> float:
+    """The vertical lattice step under a patch whose sides take ``round(extent / spacing)``
+    particles: ``spacing`` squeezed by the cells' stretch along x and y (``spacing`` itself
+    where both sides divide), so that a cell keeps the volume ``spacing^3``."""
+    nx = max(1, round(extent_x / spacing))
+    ny = max(1, round(extent_y / spacing))
+    return spacing * (spacing / (extent_x / nx)) * (spacing / (extent_y / ny))
 
 
 def settle(
