@@ -87,6 +87,8 @@ def test_unknown_top_level_key(tmp_path):
         ("sph.cfl=2.0", r"sph.cfl = 2.0 is out of range: it must be <= 1.0"),
         ("scene.resolution=2", r"scene.resolution = 2 is out of range: it must be >= 8"),
         ("fluid.spacing=fine", r"fluid.spacing = 'fine' has the wrong type"),
+        # no stage estimates the tone curve: auto was accepted, then a traceback at the stage
+        ("video.camera.gamma=auto", r"expected a number or 'linear' or 'srgb'$"),
         ("device=gpu", r"device = 'gpu' is not accepted; choose one of: auto, cpu, cuda"),
         ("sph.periodic=3", r"expected true or false"),
         ("sph=3", r"sph must be a mapping"),

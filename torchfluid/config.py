@@ -179,11 +179,10 @@ class CameraConfig:
     pixel values, ``I = encode(exposure (albedo R + ambient))`` (torchfluid.imaging). What is
     not known can be estimated from the frames (``auto``); metrics.json reports what was used."""
 
-    gamma: float | Literal["linear", "srgb", "auto"] = param(
+    gamma: float | Literal["linear", "srgb"] = param(
         "linear",
         "Tone curve of the stored frames: linear | srgb | the exponent g of a power law "
-        "(I_lin = I^g) | auto (estimated from the frames: the curve under which the waves' "
-        "brightness is symmetric about its mean).",
+        "(I_lin = I^g).",
         gt=0.0,
     )
     exposure: float = param(1.0, "Multiplier of the linear brightness.", gt=0.0)
