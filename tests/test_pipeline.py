@@ -13,7 +13,7 @@ from torchfluid.errors import ConfigError
 from torchfluid.guidance.fluid import settle
 from torchfluid.guidance.schedule import FrameSchedule, steps_within
 from torchfluid.heightfield.quality import frame_problem, noise_sigma
-from torchfluid.pipeline import Reconstructor, acoustic_step, settle_step
+from torchfluid.pipeline import HeightFieldPass, Reconstructor, acoustic_step, settle_step
 from torchfluid.run import reconstruct
 from torchfluid.run.summary import frame_metrics
 from torchfluid.runtime import read_json
@@ -349,6 +349,22 @@ def test_missing_video_exits_2(tmp_path, capsys):
 )
 def test_frame_problems_are_named(frame, previous, problem):
     assert frame_problem(frame, previous, torch.zeros(1, 8, 8)) == problem
+
+
+def test_a_video_darker_than_its_ambient_is_held_not_read_at_a_millionth_of_an_albedo():
+    """With the albedo read from each frame (mean), a frame whose mean brightness is at or below
+    video.camera.ambient has none: it was read anyway, at the 1e-6 floor of the albedo, into
+    heights of hundreds of metres (and the SPH diverged); now it is a held frame."""
+    cfg = load_config(GENTLE, ["video.path=clip.mp4", "video.camera.ambient=0.1"])
+    x = torch.linspace(0, 1, 32)
+    waves = 0.05 + 0.02 * torch.sin(6.0 * x)[None, :] * torch.cos(4.0 * x)[:, None]
+    frames = torch.stack([waves, waves + 0.1])[:, None]  # mean 0.05 (< 0.1), then 0.15
+    fields = HeightFieldPass(cfg, torch.device("cpu"))(frames)
+    assert fields.quality.problems == (
+        "no brighter than video.camera.ambient (no albedo to read)", None)
+    assert load_config(GENTLE).video.path is None  # a scene: its camera is known, no such check
+    scene = HeightFieldPass(load_config(GENTLE), torch.device("cpu"))(frames)
+    assert scene.quality.problems == (None, None)
 
 
 def test_bad_heights_are_a_problem_too():

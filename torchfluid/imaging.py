@@ -412,6 +412,20 @@ class ImageModel:
         mean = brightness.mean(dim=(-3, -2, -1)) - self.ambient
         return mean.clamp(min=1e-6) / math.cos(self.light.slant)
 
+    def unlit(self, frames: torch.Tensor) -> torch.Tensor | None:
+        """(T,) whether each frame's mean linear brightness is no more than the ambient, so that
+        ``mean`` has no albedo to read from it (:meth:`frame_albedo` is then ~0, and the
+        reflectance it divides by it is noise magnified a millionfold); None unless ``mean``.
+
+        >>> ImageModel(Light(), 0.01, ambient=0.1, brightness="mean").unlit(
+        ...     torch.tensor([0.05, 0.5]).view(2, 1, 1, 1)).tolist()
+        [True, False]
+        """
+        if self.brightness != "mean":
+            return None
+        brightness = self.linearize(frames) / self.exposure
+        return brightness.mean(dim=(-3, -2, -1)) <= self.ambient
+
     def _reflectance(self, frames: torch.Tensor) -> torch.Tensor:
         """:meth:`reflectance` before the clip at 1."""
         check_frames(frames)

@@ -138,7 +138,8 @@ class HeightFieldPass:
         frames = frames.to(self.device)
         heights = self.stage(frames)
         parts = self.split(heights)
-        quality = assess_frames(frames, heights, previous, self.stage.overbright_fraction(frames))
+        quality = assess_frames(frames, heights, previous, self.stage.overbright_fraction(frames),
+                                self.model.unlit(frames))
         fit = photometric_fit(frames, heights, self.model)
         albedo = self.model.frame_albedo(frames) if self.model.brightness == "mean" else None
         if self.device.type == "cuda":

@@ -3,8 +3,9 @@
 Three judgements of a frame, made from the frame itself (and its stage's image model), recorded
 in one frozen :class:`FrameQuality` per chunk and carried with its height fields:
 
-* **unusable** (:func:`frame_problem`): all black, saturated, without contrast, a repeat of the
-  previous frame (a dropped frame), non-finite pixels or heights. Its heights are discarded; the
+* **unusable** (:func:`frame_problem`): all black, saturated, no brighter than the camera's
+  ambient (with the albedo read from the frame), without contrast, a repeat of the previous frame
+  (a dropped frame), non-finite pixels or heights. Its heights are discarded; the
   previous targets are held still.
 * **over-bright** (:func:`is_overbright`): more than :data:`OVERBRIGHT_WARN_FRACTION` of the pixels
   brighter than a Lambertian surface can be (reflectance above
@@ -78,13 +79,17 @@ def is_noisy(snr: float | None) -> bool:
     return snr is not None and snr < NOISY_SIGNAL_TO_NOISE
 
 
-def frame_problem(frame: Tensor, previous: Tensor | None, heights: Tensor) -> str | None:
+def frame_problem(
+    frame: Tensor, previous: Tensor | None, heights: Tensor, unlit: bool = False
+) -> str | None:
     """Why a frame cannot guide the fluid, or None when it can.
 
     Args:
         frame: (1, H, W) the input frame in [0, 1].
         previous: the previous input frame, or None.
         heights: (1, H, W) the height-field stage's output for it.
+        unlit: the frame is no brighter on average than the camera's ambient, where its albedo
+            is read from it (:meth:`~torchfluid.imaging.ImageModel.unlit`).
 
     >>> frame_problem(torch.zeros(1, 4, 4), None, torch.zeros(1, 4, 4))
     'all black'
@@ -95,6 +100,8 @@ def frame_problem(frame: Tensor, previous: Tensor | None, heights: Tensor) -> st
         return "all black"
     if float(frame.min()) > BRIGHT_LEVEL:
         return "saturated"
+    if unlit:
+        return "no brighter than video.camera.ambient (no albedo to read)"
     if float(frame.std()) < MIN_CONTRAST:
         return "no contrast"
     if previous is not None and torch.equal(frame, previous):
@@ -137,7 +144,7 @@ class FrameQuality:
 
 def assess_frames(
     frames: Tensor, heights: Tensor, previous: Tensor | None = None,
-    overbright: Tensor | None = None,
+    overbright: Tensor | None = None, unlit: Tensor | None = None,
 ) -> FrameQuality:
     """The :class:`FrameQuality` of a chunk.
 
@@ -146,11 +153,14 @@ def assess_frames(
         heights: (T, 1, H, W) the stage's heights for them.
         previous: (1, H, W) the frame before the chunk (to spot a dropped first frame), or None.
         overbright: (T,) share of over-bright pixels (the stage's image model), or None.
+        unlit: (T,) frames no brighter than the ambient (the image model's
+            :meth:`~torchfluid.imaging.ImageModel.unlit`), or None.
     """
     problems = []
     for k in range(frames.shape[0]):
         before = frames[k - 1] if k else previous
-        problems.append(frame_problem(frames[k], before, heights[k]))
+        dark = unlit is not None and bool(unlit[k])
+        problems.append(frame_problem(frames[k], before, heights[k], dark))
     return FrameQuality(tuple(problems), overbright, signal_to_noise(frames))
 
 
