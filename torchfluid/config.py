@@ -249,8 +249,12 @@ class HeightFieldConfig:
         "frame's mean) | raw (I) | auto (shading for a scene and for a video whose "
         "video.camera.albedo is given, mean for a video otherwise).",
     )
-    regularization: float = param(
-        0.002, "Pentland: Tikhonov weight relative to the light's largest transfer.", gt=0.0
+    regularization: float | Literal["auto"] = param(
+        "auto",
+        "Pentland (and the starts of lambert_fit and learned's plane): Tikhonov weight relative "
+        "to the light's largest transfer, per pixel^2: auto (0.002 at 128 px, scaled with the "
+        "frame's longer side^-2: waves 1.1 frame lengths long halved at any size) or a number.",
+        gt=0.0,
     )
     fit_iterations: int = param(200, "lambert_fit: L-BFGS iterations per frame.", ge=1)
     fit_smoothness: float = param(1e-3, "lambert_fit: weight of the slope penalty.", ge=0.0)

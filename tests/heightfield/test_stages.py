@@ -89,6 +89,24 @@ def test_pentland_and_lambert_fit_recover_waves_at_oblique_light(kind):
     assert results["tsai_shah"] < results["pentland"]
 
 
+def test_pentlands_auto_weight_reads_a_patch_alike_at_every_pixel_count():
+    """The same 1 m patch of gentle_waves at 64 and 256 px: the auto weight damps its waves
+    alike (the heights' scale within 2 %), where the 128 px weight of 0.002 fixed would read
+    the 256 px frames at 0.73 of the 128 px scale (and a 512 px patch at 0.38)."""
+    gains = {}
+    for res in (64, 256):
+        cfg, frames, truth = scene_chunk("gentle_waves", 45.0, res=res, frames=1)
+        for weight in ("auto", 0.002):
+            stage = build_stage(dataclasses.replace(
+                cfg, heightfield=dataclasses.replace(cfg.heightfield, stage="pentland",
+                                                     regularization=weight)))
+            z = stage(frames)
+            gains[res, weight] = float((z * truth).sum() / (truth * truth).sum())
+    assert gains[256, "auto"] == pytest.approx(gains[64, "auto"], rel=0.02)
+    assert 0.75 < gains[256, "auto"] < 1.0
+    assert gains[256, 0.002] < 0.8 * gains[256, "auto"]
+
+
 def test_fit_heights_scale_offset_and_sign():
     truth = torch.randn(2, 1, 8, 8)
     f = fit_heights(3 * truth - 2, truth)

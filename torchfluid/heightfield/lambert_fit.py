@@ -20,7 +20,7 @@ import torch
 
 from torchfluid.config import Config
 from torchfluid.grid import remove_plane, surface_gradients, surface_gradients_transpose
-from torchfluid.heightfield.pentland import pentland_sfs
+from torchfluid.heightfield.pentland import configured_regularization, pentland_sfs
 from torchfluid.heightfield.stage import STAGES, HeightFieldStage, ShadingStage, register_stage
 from torchfluid.imaging import ImageModel, Light, check_frames, lambert_cosine_and_derivatives
 
@@ -30,7 +30,7 @@ def lambert_fit_sfs(
     light: Light,
     iterations: int = 200,
     smoothness: float = 1e-3,
-    regularization: float = 0.002,
+    regularization: float | None = None,
     init: torch.Tensor | None = None,
     plane: bool = True,
 ) -> torch.Tensor:
@@ -45,7 +45,7 @@ def lambert_fit_sfs(
         light: the light.
         iterations: the most L-BFGS iterations a frame (the fit runs them out).
         smoothness: weight of the slope penalty.
-        regularization: Tikhonov weight of the Pentland start.
+        regularization: Tikhonov weight of the Pentland start (None: the frame size's).
         init: (T, 1, H, W) start heights (pixel units) instead of the Pentland solution.
         plane: the reflectance is absolute, so the frames' mean slope (a plane) can be fitted;
             with ``False`` the fitted heights' least-squares plane is removed.
@@ -131,7 +131,7 @@ class LambertFit(ShadingStage):
         height_scale: multiplier from pixel units to ``pixel_size`` metres.
         iterations: the most L-BFGS iterations a frame.
         smoothness: weight of the slope penalty.
-        regularization: Tikhonov weight of the Pentland start.
+        regularization: Tikhonov weight of the Pentland start (None: the frame size's).
         start: a stage whose :meth:`~torchfluid.heightfield.stage.HeightFieldStage.estimate`
             gives the start heights (pixel units), or None for the Pentland start.
 
@@ -147,13 +147,13 @@ class LambertFit(ShadingStage):
         height_scale: float = 1.0,
         iterations: int = 200,
         smoothness: float = 1e-3,
-        regularization: float = 0.002,
+        regularization: float | None = None,
         start: HeightFieldStage | None = None,
     ) -> None:
         super().__init__(model, height_scale)
         self.iterations = int(iterations)
         self.smoothness = float(smoothness)
-        self.regularization = float(regularization)
+        self.regularization = None if regularization is None else float(regularization)
         self.start = start
 
     def estimate(self, frames: torch.Tensor) -> torch.Tensor:
@@ -183,5 +183,5 @@ def _build_lambert_fit(cfg: Config) -> LambertFit:
         start.frame_by_frame = True  # each frame is fitted alone, so it starts alone too
     return LambertFit(
         ImageModel.from_config(cfg), height_scale=h.height_scale, iterations=h.fit_iterations,
-        smoothness=h.fit_smoothness, regularization=h.regularization, start=start,
+        smoothness=h.fit_smoothness, regularization=configured_regularization(cfg), start=start,
     )

@@ -37,7 +37,7 @@ from torchfluid.config import Config
 from torchfluid.errors import UserError
 from torchfluid.heightfield import sfs_net
 from torchfluid.heightfield.light_estimate import LightEstimate, frame_skewness
-from torchfluid.heightfield.pentland import with_agreed_mean_slope
+from torchfluid.heightfield.pentland import configured_regularization, with_agreed_mean_slope
 from torchfluid.heightfield.quality import OVERBRIGHT_WARN_FRACTION
 from torchfluid.heightfield.sfs_net import SFSUNet
 from torchfluid.heightfield.stage import HeightFieldStage, register_stage
@@ -321,7 +321,7 @@ class LearnedStage(HeightFieldStage):
         model: the camera, for the mean slope; None, or one whose reflectance is not absolute:
             no plane is added.
         regularization: ``pentland``'s Tikhonov weight, for the linear heights the plane is
-            checked against.
+            checked against (None: the frame size's).
         mean_slope: whether the surface can have a mean slope (walls; ``sph.periodic: false``).
         frame_by_frame: run the network on one frame (its temporal window) at a time, the light
             given: a convolution's rounding depends on the batch it runs in, so only then is a
@@ -337,7 +337,8 @@ class LearnedStage(HeightFieldStage):
         self, network: nn.Module, pixel_size: float, height_scale: float = 1.0,
         light: Light | None = None, light_input: str = "given",
         trained_on: dict[str, Any] | None = None, model: ImageModel | None = None,
-        regularization: float = 0.002, mean_slope: bool = True, frame_by_frame: bool = False,
+        regularization: float | None = None, mean_slope: bool = True,
+        frame_by_frame: bool = False,
     ) -> None:
         super().__init__(pixel_size, height_scale)
         if light_input not in LIGHT_INPUTS:
@@ -350,7 +351,7 @@ class LearnedStage(HeightFieldStage):
         self.light_input = light_input
         self.trained_on = dict(trained_on or {})
         self.model = model
-        self.regularization = float(regularization)
+        self.regularization = None if regularization is None else float(regularization)
         #: whether :meth:`estimate` adds the plane of the mean reflectance (see above)
         self.adds_plane = (
             bool(getattr(network, "relative_brightness", False))
@@ -365,7 +366,7 @@ class LearnedStage(HeightFieldStage):
     def from_checkpoint(
         cls, path: str | Path, pixel_size: float, height_scale: float = 1.0,
         light: Light | None = None, light_input: str = "given", model: ImageModel | None = None,
-        regularization: float = 0.002, mean_slope: bool = True,
+        regularization: float | None = None, mean_slope: bool = True,
     ) -> LearnedStage:
         ckpt = read_learned_checkpoint(path)
         return cls(ckpt.network, pixel_size, height_scale, light, light_input, ckpt.trained_on,
@@ -491,6 +492,6 @@ def _build_learned(cfg: Config) -> LearnedStage:
     return LearnedStage.from_checkpoint(
         checkpoint_path(cfg), input_pixel_size(cfg), h.height_scale,
         Light.from_config(cfg.light), h.light_input, ImageModel.from_config(cfg),
-        h.regularization, mean_slope=not cfg.sph.periodic,
+        configured_regularization(cfg), mean_slope=not cfg.sph.periodic,
     )
 

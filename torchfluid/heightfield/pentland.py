@@ -14,6 +14,13 @@ a linear filter of ``z``. With the central-difference derivative of the renderer
 is the Tikhonov-regularized inverse (``lambda`` = ``heightfield.regularization``). Frames are
 zero-padded to twice their size so the periodic FFT does not wrap one border onto the other.
 
+The weight damps the longest waves, which the frame holds least of and its borders and mean
+disturb most: a wave along the light is halved at ``|k| = sqrt(lambda)`` (radians a pixel).
+``auto`` (:func:`frame_regularization`) sets it for the frame's size, so that the same waves of
+the same patch are damped alike at any pixel count: waves 1.1 frame lengths long (its longer
+side) are halved. A fixed weight would damp a patch filmed at four times the pixels to a third
+of its heights.
+
 The mean slope (the zero frequency of the gradient, e.g. a sloshing tank's tilt) is invisible to
 the Fourier inverse. With an absolute reflectance (the camera known: ``brightness: shading``) it is
 recovered from the mean reflectance by solving the exact Lambertian
@@ -46,12 +53,26 @@ MIN_PLANE_SLANT_SIN = NEAR_OVERHEAD_SIN
 #: :func:`with_agreed_mean_slope`: two readings of a plane agree when they differ by at most this
 #: fraction of the larger.
 PLANE_AGREEMENT = 0.5
+#: ``regularization: auto``: the Tikhonov weight of a frame whose longer side is
+#: :data:`REFERENCE_SIDE` pixels (waves 1.1 frame lengths long halved), scaled as ``side^-2``.
+REFERENCE_REGULARIZATION = 0.002
+REFERENCE_SIDE = 128
+
+
+def frame_regularization(height: int, width: int) -> float:
+    """The Tikhonov weight of ``heightfield.regularization: auto`` for (height, width) frames:
+    the same damping, in frame lengths, at every size.
+
+    >>> frame_regularization(128, 128), frame_regularization(256, 512) * 16
+    (0.002, 0.002)
+    """
+    return REFERENCE_REGULARIZATION * (REFERENCE_SIDE / max(height, width)) ** 2
 
 
 def pentland_sfs(
     reflectance: torch.Tensor,
     light: Light,
-    regularization: float = 0.002,
+    regularization: float | None = None,
     pad: bool = True,
     plane: bool = True,
 ) -> torch.Tensor:
@@ -61,7 +82,8 @@ def pentland_sfs(
         reflectance: ``R = n . l`` per pixel (see
             :meth:`~torchfluid.imaging.ImageModel.reflectance`).
         light: the light.
-        regularization: Tikhonov weight relative to ``sin(slant)^2``.
+        regularization: Tikhonov weight relative to ``sin(slant)^2``; None: the frame size's
+            (:func:`frame_regularization`).
         pad: zero-pad to twice the size before the FFT.
         plane: add the mean slope read from the mean reflectance (only meaningful when the
             reflectance is absolute).
@@ -71,9 +93,11 @@ def pentland_sfs(
     torch.Size([2, 1, 16, 16])
     """
     check_frames(reflectance)
+    t, _, h, w = reflectance.shape
+    if regularization is None:
+        regularization = frame_regularization(h, w)
     if regularization <= 0:
         raise ValueError(f"regularization must be > 0, got {regularization}")
-    t, _, h, w = reflectance.shape
     e = reflectance - reflectance.mean(dim=(-2, -1), keepdim=True)
     hp, wp = (2 * h, 2 * w) if pad else (h, w)
     if pad:
@@ -116,7 +140,7 @@ def with_agreed_mean_slope(
     waves: torch.Tensor,
     reflectance: torch.Tensor,
     light: Light,
-    regularization: float = 0.002,
+    regularization: float | None = None,
     frames_ok: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """:func:`with_mean_slope` for heights from another stage, where two readings of the plane
@@ -211,7 +235,8 @@ class Pentland(ShadingStage):
     Args:
         model: the light and camera assumed (the scene's); gives the pixel size.
         height_scale: multiplier from pixel units to ``pixel_size`` metres.
-        regularization: Tikhonov weight relative to ``sin(slant)^2``.
+        regularization: Tikhonov weight relative to ``sin(slant)^2``; None: the frame size's
+            (:func:`frame_regularization`).
 
     >>> stage = Pentland(ImageModel(Light(45.0, 45.0), 0.01), regularization=0.01)
     >>> stage(torch.rand(2, 1, 16, 16)).mean(dim=(1, 2, 3)).abs().max() < 1e-6  # zero-mean
@@ -219,22 +244,30 @@ class Pentland(ShadingStage):
     """
 
     def __init__(
-        self, model: ImageModel, *, height_scale: float = 1.0, regularization: float = 0.002
+        self, model: ImageModel, *, height_scale: float = 1.0,
+        regularization: float | None = None,
     ) -> None:
         super().__init__(model, height_scale)
-        self.regularization = float(regularization)
+        self.regularization = None if regularization is None else float(regularization)
 
     def estimate(self, frames: torch.Tensor) -> torch.Tensor:
         e = self.model.reflectance(frames)
         return pentland_sfs(e, self.model.light, self.regularization, plane=self.model.absolute)
 
     def extra_repr(self) -> str:
-        return f"regularization={self.regularization:g}, " + super().extra_repr()
+        weight = "auto" if self.regularization is None else f"{self.regularization:g}"
+        return f"regularization={weight}, " + super().extra_repr()
+
+
+def configured_regularization(cfg: Config) -> float | None:
+    """``heightfield.regularization`` as the stages take it (None: ``auto``)."""
+    weight = cfg.heightfield.regularization
+    return None if weight == "auto" else float(weight)
 
 
 @register_stage("pentland")
 def _build_pentland(cfg: Config) -> Pentland:
-    h = cfg.heightfield
     return Pentland(
-        ImageModel.from_config(cfg), height_scale=h.height_scale, regularization=h.regularization
+        ImageModel.from_config(cfg), height_scale=cfg.heightfield.height_scale,
+        regularization=configured_regularization(cfg),
     )
