@@ -93,6 +93,9 @@ def test_unknown_top_level_key(tmp_path):
         ("sph.periodic=3", r"expected true or false"),
         ("sph=3", r"sph must be a mapping"),
         ("noequals", r"--set expects key=value"),
+        ("scene.seed=-1", r"scene.seed = -1 is out of range: it must be >= 0"),
+        ("seed=18446744073709551616", r"seed = 18446744073709551616 is out of range: it must be"),
+        ("threads=100000", r"threads = 100000 is out of range: it must be <= 1024"),
     ],
 )
 def test_bad_values_name_field_value_and_range(override, pattern):
@@ -184,3 +187,4 @@ def test_auto_over_auto_keeps_the_keys_in_files_as_on_the_command_line(tmp_path)
     assert load_config(tmp_path / "c.yaml").light.estimator == "learned"
     assert load_config(tmp_path / "a.yaml", ["light=auto", "light=auto"]).light.estimator == (
         "learned")
+

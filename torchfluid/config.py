@@ -164,7 +164,8 @@ class SceneConfig:
     wavelength: float = param(
         0.0, "Dominant wavelength in metres; 0 picks the scene's own default.", ge=0.0
     )
-    seed: int = param(0, "Seed of the scene's random phases and directions, and of its noise.")
+    seed: int = param(0, "Seed of the scene's random phases and directions, and of its noise.",
+                      ge=0, le=2**32 - 1)
     write_frames: bool = param(
         True, "synth also writes lossless PNG frames (frames/); video.mp4 is lossy mp4v."
     )
@@ -632,13 +633,14 @@ class Config:
     """A whole experiment: input, height-field stage, fluid, solver, guidance."""
 
     name: str = param("default", "Experiment name; the run dir is runs/<name>/<timestamp>/.")
-    seed: int = param(0, "Seed set once at the start of a run (torch, numpy, random).")
+    seed: int = param(0, "Seed set once at the start of a run (torch, numpy, random).",
+                      ge=0, le=2**63 - 1)
     device: str = param("auto", "auto | cpu | cuda (auto = CUDA when available).")
     threads: int | Literal["auto"] = param(
         "auto",
         "CPU threads: auto (one below 16k particles, more for larger fluids when cores are "
         "free; docs/BENCHMARKS.md 'Threads') or a count (--threads N).",
-        ge=1,
+        ge=1, le=1024,
     )
     scene: SceneConfig = section(SceneConfig, "Synthetic scene with ground truth.")
     light: LightConfig = section(LightConfig, "Light of the scene, assumed by SFS.")

@@ -56,6 +56,9 @@ def test_train_config_errors(tmp_path, capsys):
         load_train_config(TINY, ["data.families=[wind_sea, broadband]"])
     with pytest.raises(ConfigError, match="'waves' is not accepted"):
         load_train_config(TINY, ["data.families=[waves]"])
+    for key in ("seed", "validation.seed"):
+        with pytest.raises(ConfigError, match=f"{key} = -1 is out of range: it must be >= 0"):
+            load_train_config(TINY, [f"{key}=-1"])
     assert main(["train", str(TINY), "--set", "model.frames=2"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "model.frames = 2 must be odd" in err[0]

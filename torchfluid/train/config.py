@@ -161,7 +161,7 @@ class ValidationConfig:
     tilts_deg: tuple[float, ...] = param(
         (45.0, 160.0, 290.0), "Tilts of the validation light, degrees (cycled over the draws)."
     )
-    seed: int = param(12345, "Seed of the validation draws.")
+    seed: int = param(12345, "Seed of the validation draws.", ge=0, le=2**32 - 1)
 
 
 @dataclass(frozen=True)
@@ -180,9 +180,10 @@ class TrainConfig:
     """A training run of the learned height-field stage."""
 
     name: str = param("train", "Run name; the run dir is runs/<name>/<timestamp>/.")
-    seed: int = param(0, "Seed of the weights' initialization and of the data (per rank).")
+    seed: int = param(0, "Seed of the weights' initialization and of the data (per rank).",
+                      ge=0, le=2**63 - 1)
     device: str = param("auto", "auto | cpu | cuda.", choices=("auto", "cpu", "cuda"))
-    threads: int = param(0, "torch threads per process (0: torch's default).", ge=0)
+    threads: int = param(0, "torch threads per process (0: torch's default).", ge=0, le=1024)
     model: ModelConfig = section(ModelConfig, "The network.")
     data: DataConfig = section(DataConfig, "Training data.")
     optim: OptimConfig = section(OptimConfig, "Optimizer, schedule, loss.")
