@@ -188,3 +188,12 @@ def test_auto_over_auto_keeps_the_keys_in_files_as_on_the_command_line(tmp_path)
     assert load_config(tmp_path / "a.yaml", ["light=auto", "light=auto"]).light.estimator == (
         "learned")
 
+
+def test_lists_nested_too_deeply_are_a_config_error(tmp_path):
+    deep = "[" * 5000 + "]" * 5000
+    (tmp_path / "deep.yaml").write_text(f"scene: {deep}\n")
+    with pytest.raises(ConfigError, match="holds a value YAML cannot read: lists or mappings "
+                                          "nested too deeply"):
+        load_config(tmp_path / "deep.yaml")
+    with pytest.raises(ConfigError, match="the value is not valid YAML"):
+        load_config(None, [f"scene.frames={deep}"])

@@ -718,9 +718,13 @@ def parse_yaml(text: str) -> Any:
 
     Raises:
         yaml.YAMLError: text that is not YAML.
-        ValueError: a value YAML cannot hold (an integer of more than 4,300 digits).
+        ValueError: a value YAML cannot hold (an integer of more than 4,300 digits, lists or
+            mappings nested too deeply to read).
     """
-    return yaml.load(text, Loader=_Loader)  # noqa: S506 - a SafeLoader subclass
+    try:
+        return yaml.load(text, Loader=_Loader)  # noqa: S506 - a SafeLoader subclass
+    except RecursionError:
+        raise ValueError("lists or mappings nested too deeply") from None
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:
