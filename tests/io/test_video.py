@@ -159,6 +159,14 @@ def test_corrupt_image_in_folder(tmp_path):
         read_frames(tmp_path / "imgs")
 
 
+def test_an_image_broken_after_its_signature_adds_no_opencv_message(tmp_path, capfd):
+    write_images(tmp_path / "imgs", ["a.png"], [(8, 8)])
+    (tmp_path / "imgs" / "b.png").write_bytes(b"\x89PNG\r\n\x1a\nxx")
+    with pytest.raises(VideoError, match="b.png cannot be decoded"):
+        read_frames(tmp_path / "imgs")
+    assert capfd.readouterr().err == ""
+
+
 def test_crop_outside_frame(tmp_path):
     write_images(tmp_path / "imgs", ["a.png"], [(8, 8)])
     with pytest.raises(VideoError, match=r"falls outside its 8x8"):

@@ -43,6 +43,9 @@ import torch  # noqa: E402
 from torchfluid.errors import VideoError  # noqa: E402
 from torchfluid.runtime import atomic_path  # noqa: E402
 
+# as do OpenCV's image decoders ("IHDR chunk shall be first"), whoever imported cv2 first
+cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+
 log = logging.getLogger(__name__)
 
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm", ".mpg", ".mpeg", ".wmv")
