@@ -114,6 +114,17 @@ BAD_INPUTS = {
         lambda d: ["--video", str(_video(d / "v.mp4")), "--set",
                    f"video.truth={_write(d / 't.npz', b'not a truth')}"],
         "is not an .npz of numbers holding 'heights' (T, 1, H, W)"),
+    "truth a broken zip": (
+        lambda d: ["--video", str(_video(d / "v.mp4")), "--set",
+                   "video.truth=" + str(_write(d / "t.npz", b"PK\x03\x04broken"))],
+        "is not an .npz of numbers holding 'heights' (T, 1, H, W) (BadZipFile)"),
+    "truth of complex heights": (
+        lambda d: ["--video", str(_video(d / "v.mp4")), "--set",
+                   f"video.truth={_truth(d / 't.npz', dtype=np.complex64)}"],
+        "is not an .npz of numbers holding 'heights' (T, 1, H, W) (ValueError)"),
+    "truth missing": (
+        lambda d: ["--video", str(_video(d / "v.mp4")), "--set", f"video.truth={d / 'no.npz'}"],
+        "video.truth not found"),
     "a huge albedo": (
         lambda d: ["--video", str(_video(d / "v.mp4")), "--set", "video.camera.albedo=1e308"],
         "is out of range: at most 1e+12 in size"),
@@ -206,8 +217,9 @@ def _mkdir(path: Path) -> Path:
     return path
 
 
-def _truth(path: Path, frames: int = 3, size: int = 16, nan: bool = False) -> Path:
-    heights = np.zeros((frames, 1, size, size), np.float32)
+def _truth(path: Path, frames: int = 3, size: int = 16, nan: bool = False,
+           dtype: type = np.float32) -> Path:
+    heights = np.zeros((frames, 1, size, size), dtype)
     if nan:
         heights[1, 0, 3, 3] = np.nan
     np.savez(path, heights=heights)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -195,14 +196,23 @@ def _video_truth(video_cfg, info: SourceInfo):
     import numpy as np
 
     path = video_cfg.truth
+    if not Path(path).exists():
+        raise VideoError(f"video.truth not found: {path}")
+    if not Path(path).is_file():
+        raise VideoError(f"video.truth {path} is a folder or not a regular file; give an .npz file")
     try:
         with np.load(path) as data:
-            heights = np.asarray(data["heights"], dtype=np.float32)
-    except (OSError, ValueError, KeyError) as exc:
+            heights = np.asarray(data["heights"])
+        if heights.dtype.kind not in "biuf":
+            raise ValueError(f"dtype {heights.dtype}")
+    except OSError:
+        raise  # a file that cannot be read (permissions): its own one line
+    except Exception as exc:  # noqa: BLE001 (a truncated zip, a corrupt header: a bad file)
         raise VideoError(
             f"video.truth {path} is not an .npz of numbers holding 'heights' (T, 1, H, W) "
             f"({type(exc).__name__})"
         ) from None
+    heights = heights.astype(np.float32)
     if heights.ndim != 4 or heights.shape[1] != 1 or heights.shape[2:] != info.frame_size:
         raise VideoError(
             f"video.truth {path}: heights of shape {heights.shape}, expected (T, 1, "
