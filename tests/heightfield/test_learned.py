@@ -79,6 +79,8 @@ def _bad_checkpoints(tmp_path):
     torch.save({**good, "arch": "resnet9000"}, tmp_path / "arch.pt")
     out["arch"] = (tmp_path / "arch.pt", "unknown architecture 'resnet9000'; registered: sfs_unet,"
                    " tiny_conv")
+    torch.save({**good, "arch": ["tiny_conv"]}, tmp_path / "arch_list.pt")
+    out["arch list"] = (tmp_path / "arch_list.pt", "arch_list.pt: unknown architecture")
     state = dict(good["state_dict"])
     state["net.0.weight"] = torch.zeros(4, 1, 5, 5)
     torch.save({**good, "state_dict": state}, tmp_path / "shape.pt")

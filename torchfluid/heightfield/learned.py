@@ -132,7 +132,7 @@ def save_learned_checkpoint(
     >>> net = TinyHeightNet(channels=8)
     >>> save_learned_checkpoint("net.pt", net, "tiny_conv", {"channels": 8})  # doctest: +SKIP
     """
-    if arch not in ARCHITECTURES:
+    if not isinstance(arch, str) or arch not in ARCHITECTURES:
         raise ValueError(f"unknown architecture {arch!r}; registered: {', '.join(ARCHITECTURES)}")
     kwargs = dict(arch_kwargs or {})
     _check_plain(kwargs, "arch_kwargs")
@@ -199,7 +199,7 @@ def read_learned_checkpoint(
             "torchfluid train, which writes learned.pt)"
         )
     arch = ckpt["arch"]
-    if arch not in ARCHITECTURES:
+    if not isinstance(arch, str) or arch not in ARCHITECTURES:
         raise UserError(
             f"{p}: unknown architecture {arch!r}; registered: {', '.join(sorted(ARCHITECTURES))}"
         )
