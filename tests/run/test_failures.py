@@ -584,6 +584,14 @@ def test_a_full_disk_without_tmpfs(tmp_path, monkeypatch, capsys):
 # --------------------------------------------------------------------------- resume
 
 
+def test_a_checkpoint_of_garbage_is_named_damaged_without_torchs_advice(tmp_path):
+    path = _write(tmp_path / "checkpoint_00001.pt", b"garbage\n")
+    with pytest.raises(UserError) as info:
+        load_checkpoint(path)
+    assert str(info.value) == (f"cannot read checkpoint {path}: the file is damaged or not a "
+                               "torch.save file (UnpicklingError)")
+
+
 @pytest.mark.slow
 def test_resume_skips_a_truncated_checkpoint_and_says_which_one_it_used(tmp_path, caplog):
     cfg = load_config(GENTLE, [*TINY, "scene.frames=4", "output.checkpoint_every=1",

@@ -72,6 +72,16 @@ def test_train_config_errors(tmp_path, capsys):
             load_train_config(TINY, [f"{empty}=[]"])
 
 
+def test_a_garbage_training_checkpoint_is_skipped_as_damaged(tmp_path, caplog):
+    from torchfluid.train.loop import _load_latest
+
+    (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "checkpoints" / "step_000003.pt").write_bytes(b"garbage\n")
+    assert _load_latest(tmp_path) is None
+    assert "(damaged or not a torch.save file: UnpicklingError); skipping it" in caplog.text
+    assert "weights_only" not in caplog.text
+
+
 def test_a_diverging_training_stops_with_one_line_and_keeps_finite_weights(tmp_path, capsys):
     """A learning rate that throws the weights to infinity: the run fails at the first step
     whose gradients are not finite, before the optimizer spoils the weights."""

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from torchfluid.errors import UserError
+from torchfluid.errors import UserError, error_line
 from torchfluid.runtime import write_torch
 
 #: Version of the checkpoint layout (checked on resume).
@@ -71,9 +71,11 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     """
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
+    except OSError as exc:
+        raise UserError(f"cannot read checkpoint {path}: {error_line(exc)}") from exc
     except Exception as exc:  # a foreign or damaged file: tell the user which one
-        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise UserError(f"cannot read checkpoint {path}: {reason}") from exc
+        raise UserError(f"cannot read checkpoint {path}: the file is damaged or not a torch.save "
+                        f"file ({type(exc).__name__})") from exc
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
         found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
         raise UserError(

@@ -334,7 +334,9 @@ def _load_latest(run_dir: Path) -> dict[str, Any] | None:
         try:
             payload = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as exc:  # noqa: BLE001 (a truncated file: take the one before)
-            log.warning("cannot read %s (%s); skipping it", path, error_line(exc))
+            reason = (error_line(exc) if isinstance(exc, OSError)
+                      else f"damaged or not a torch.save file: {type(exc).__name__}")
+            log.warning("cannot read %s (%s); skipping it", path, reason)
             continue
         if not isinstance(payload, dict) or payload.get("format") != TRAIN_CHECKPOINT_FORMAT:
             raise UserError(f"{path} is not a training checkpoint of {TRAIN_CHECKPOINT_FORMAT}")
