@@ -45,6 +45,11 @@ def test_missing_videos_are_user_errors(tmp_path, spec, message):
         batch.expand_videos([str(tmp_path / spec)])
 
 
+def test_an_empty_video_path_is_not_the_current_folder(tmp_path):
+    with pytest.raises(UserError, match="--videos is empty; give a path"):
+        batch.expand_videos([str(tmp_path), ""])
+
+
 def fake_reconstruct(cfg, out, progress=True, *, resume=False):
     """A run that fails on videos named bad*, else writes a complete metrics.json."""
     video = Path(cfg.video.path)

@@ -73,13 +73,16 @@ def expand_videos(specs: Sequence[str]) -> list[Path]:
     video once, absolute (the runs may run elsewhere, on a shared file system).
 
     Raises:
-        UserError: no video, a path that does not exist, or a pattern that matches nothing.
+        UserError: no video, an empty path, a path that does not exist, or a pattern that
+            matches nothing.
 
     >>> expand_videos(["/"])
     [PosixPath('/')]
     """
     videos: list[Path] = []
     for spec in specs:
+        if not spec.strip():  # an unset shell variable: not the current folder
+            raise UserError("--videos is empty; give a path")
         if glob.has_magic(spec):
             matches = sorted(glob.glob(spec), key=natural_key)
             if not matches:
