@@ -290,6 +290,10 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` only if the block succeeds.
 
     A crash or kill mid-write leaves the previous file (or none), never a half-written one.
+
+    Raises:
+        UserError: ``path`` is a folder, a device, a pipe or a socket (the rename would replace
+            it, ``/dev/null`` included).
     """
     path = Path(path)
     try:
@@ -297,6 +301,9 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     except FileExistsError as exc:  # a file stands where a folder of the path should be
         raise NotADirectoryError(errno.ENOTDIR, "Not a directory (a file is in the way)",
                                  exc.filename) from None
+    if path.exists() and not path.is_file():
+        what = "a folder" if path.is_dir() else "not a regular file (a device, pipe or socket)"
+        raise UserError(f"{path} is {what}; give the path of a file to write")
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)

@@ -581,6 +581,14 @@ def test_a_full_disk_without_tmpfs(tmp_path, monkeypatch, capsys):
     assert not [p for p in (tmp_path / "run").iterdir() if p.name.startswith(".metrics")]
 
 
+def test_a_file_written_onto_a_folder_or_a_device_is_refused_and_the_device_stays(tmp_path):
+    fifo = _fifo(tmp_path / "out.json")
+    for target, what in ((tmp_path, "a folder"), (fifo, "not a regular file")):
+        with pytest.raises(UserError, match=f"{target} is {what}"):
+            runtime.write_json(target, {"a": 1})
+    assert fifo.is_fifo() and sorted(p.name for p in tmp_path.iterdir()) == ["out.json"]
+
+
 # --------------------------------------------------------------------------- resume
 
 
