@@ -55,6 +55,13 @@ def error_line(exc: BaseException) -> str:
 
 
 def out_of_memory(exc: BaseException) -> bool:
-    """Whether ``exc`` is torch's out-of-memory error (torch is not imported for it)."""
+    """Whether ``exc`` is torch's out-of-memory error (torch is not imported for it), or its CPU
+    allocator's, which is a plain ``RuntimeError``.
+
+    >>> out_of_memory(RuntimeError("DefaultCPUAllocator: can't allocate memory: you tried ..."))
+    True
+    """
+    if isinstance(exc, RuntimeError) and "DefaultCPUAllocator: can't allocate memory" in str(exc):
+        return True
     torch = sys.modules.get("torch")
     return torch is not None and isinstance(exc, torch.OutOfMemoryError)

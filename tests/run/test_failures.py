@@ -581,6 +581,17 @@ def test_a_full_disk_without_tmpfs(tmp_path, monkeypatch, capsys):
     assert not [p for p in (tmp_path / "run").iterdir() if p.name.startswith(".metrics")]
 
 
+def test_the_cpu_allocator_failing_is_out_of_memory_in_one_line(monkeypatch, capsys):
+    def allocate(*args, **kwargs):
+        raise RuntimeError("[enforce fail at alloc_cpu.cpp:127] err == 0. DefaultCPUAllocator: "
+                           "can't allocate memory: you tried to allocate 80000000000 bytes.")
+
+    monkeypatch.setattr("torchfluid.scenes.write_scene", allocate)
+    assert main(["synth", str(GENTLE), "--out", "unused"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("torchfluid: error: out of memory ([enforce fail")
+
+
 def test_a_file_written_onto_a_folder_or_a_device_is_refused_and_the_device_stays(tmp_path):
     fifo = _fifo(tmp_path / "out.json")
     for target, what in ((tmp_path, "a folder"), (fifo, "not a regular file")):
