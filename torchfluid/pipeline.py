@@ -722,9 +722,10 @@ class Reconstructor:
 
         The fluid can reach no other mean level, since its volume is conserved. It lies below
         the block's nominal top (``fluid.rest_level``) by the settling's compression, ``g H /
-        (2 c^2)`` of the depth H (0.25 % at ``sph.v_max``'s ten-fold sound speed), which is a
-        sizeable share of gentle waves: targets reckoned from the nominal top would pull the
-        whole surface up against the fluid's volume, and the surface would be scored as low.
+        (2 c^2)`` of the depth H (0.25 % at the default sound speed, ten times ``sqrt(2 g H)``),
+        which is a sizeable share of gentle waves: targets reckoned from the nominal top would
+        pull the whole surface up against the fluid's volume, and the surface would be scored
+        that much low.
         """
         return float(self.surface(fluid).mean())
 
