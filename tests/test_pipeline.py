@@ -282,6 +282,28 @@ def test_initial_shape_keeps_a_walled_fluid_inside_its_tank():
 
 
 @pytest.mark.slow
+def test_a_walled_patch_that_is_not_square_stays_in_its_tank():
+    """16 x 27 px: the spacing divides the short side only and the long one takes 12 stretched
+    columns; the fluid settles and follows a few frames of a wave inside its tank (with a hole in
+    the floor by the far wall it diverged in the settle: particles crossed a wall)."""
+    width = 27
+    rec = Reconstructor(tiny_config("sph.periodic=false", "fluid.spacing=0.0286"),
+                        (PIXELS, width), EXTENT / PIXELS, 25.0, torch.device("cpu"))
+    assert rec.block.lattice_spacings()[0] != rec.block.spacing  # stretched along x
+    start = rec.start()
+    state, offset, level = start.fluid, start.target_offset, start.still_level
+    x = (torch.arange(width) + 0.5) * (EXTENT / PIXELS)
+    previous = None
+    for frame in range(3):
+        row = 0.012 * torch.cos(math.pi * x / (width * EXTENT / PIXELS))
+        low = (row * math.sin(2 * math.pi * (frame + 1) / 10)).expand(PIXELS, width)[None].clone()
+        result = rec.advance_frame(state, frame, rec.targets(low, previous, offset, level), offset)
+        state, previous = result.state, low
+        assert sum(s.rollbacks for s in result.steps) == 0
+        assert rec.solver.wall_penetration(state.positions).item() == 0.0
+
+
+@pytest.mark.slow
 def test_unguided_fluid_does_not_follow(settled):
     """The same run with both weights 0: the surface stays flat (the test above is not free)."""
     _, start = settled

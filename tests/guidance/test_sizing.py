@@ -142,3 +142,20 @@ def test_a_square_patch_keeps_its_cubic_lattice():
     b = FluidBlock.fit(1.0, 1.0, 0.03, 0.2, 0.0, 2.0, True)
     assert b.lattice_spacings() == (b.spacing,) * 3 and b.depth == 7 * b.spacing
     assert torch.equal(b.lattice(), lattice_block((0.0, 0.0, b.floor), (1.0, 1.0, 1e-9), b.spacing))
+
+
+def test_the_tank_of_a_patch_that_is_not_square_has_no_hole_by_its_far_wall():
+    """The floor and the walls are sampled along the fluid's own columns: the spacing divides
+    the 0.2 m side, not the 0.3375 m one (11.8 spacings, 12 stretched columns), where whole
+    spacings stopped 1.8 spacings short of the far wall and the fluid above that hole in the
+    floor sank through it (a walled 160 x 96 px video diverged: particles crossed a wall)."""
+    block = FluidBlock.fit(27 / 80, 0.2, 0.0286, 0.1, 0.0, 2.0, False)
+    solver = make_solver(block, load_config(None, ["sph.periodic=false"]), torch.device("cpu"))
+    b = solver.boundary_positions.double()
+    s = block.spacing
+    floor = b[(b[:, 2] < block.floor) & (b[:, 2] > block.floor - s)]  # its first layer
+    ticks = torch.unique(floor[:, 0])
+    inside = ticks[(ticks > 0) & (ticks < block.extent_x)]
+    columns = torch.unique(block.lattice(dtype=torch.float64)[:, 0])
+    assert inside.shape == columns.shape and torch.allclose(inside, columns)
+    assert float(torch.diff(ticks).max()) <= s * (1 + 1e-5)  # no gap, up to the wall layers

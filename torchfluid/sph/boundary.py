@@ -18,7 +18,6 @@ Example:
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import torch
@@ -30,17 +29,32 @@ from torchfluid.sph.neighbors import Box, minimum_image, neighbor_pairs
 __all__ = ["boundary_volumes", "box_boundary_particles"]
 
 
+def _side_samples(lo: float, hi: float, spacing: float) -> Tensor:
+    """Centres (float64) of ``round((hi - lo) / spacing)`` even steps tiling ``[lo, hi]``, as the
+    fluid's lattice tiles a side (:meth:`~torchfluid.guidance.fluid.FluidBlock.lattice`): steps of
+    ``spacing`` itself where it divides the side, else stretched or squeezed to fit."""
+    n = max(1, round((hi - lo) / spacing))
+    step = spacing if abs(n * spacing - (hi - lo)) <= 1e-6 * spacing else (hi - lo) / n
+    return lo + (torch.arange(n, dtype=torch.float64) + 0.5) * step
+
+
 def _axis_coordinates(
     lo: float, hi: float, spacing: float, layers: int, lower: bool, upper: bool, periodic: bool
 ) -> tuple[Tensor, Tensor]:
-    """Coordinates along one axis (float64) and whether each lies in a wall layer."""
+    """Coordinates along one axis (float64) and whether each lies in a wall layer.
+
+    Along a wall the samples tile the whole side evenly (:func:`_side_samples`; whole steps of
+    ``spacing`` that stop short of ``hi`` left the floor and walls a hole up to two spacings
+    wide at the upper wall, under the fluid where it tiles that side evenly); across it the
+    layers are ``spacing`` apart."""
     if periodic:
         n = max(1, round((hi - lo) / spacing))
         step = (hi - lo) / n
         coords = lo + (torch.arange(n, dtype=torch.float64) + 0.5) * step
         return coords, torch.zeros(n, dtype=torch.bool)
-    n = int(math.floor((hi - lo) / spacing + 1e-6))
-    parts = [lo + (torch.arange(n, dtype=torch.float64) + 0.5) * spacing]
+    inside = _side_samples(lo, hi, spacing)
+    n = inside.shape[0]
+    parts = [inside]
     walls = [torch.zeros(n, dtype=torch.bool)]
     layer = torch.arange(layers, dtype=torch.float64)
     if lower:
