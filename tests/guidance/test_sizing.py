@@ -159,3 +159,10 @@ def test_the_tank_of_a_patch_that_is_not_square_has_no_hole_by_its_far_wall():
     columns = torch.unique(block.lattice(dtype=torch.float64)[:, 0])
     assert inside.shape == columns.shape and torch.allclose(inside, columns)
     assert float(torch.diff(ticks).max()) <= s * (1 + 1e-5)  # no gap, up to the wall layers
+    # the rest fluid that sizes the wall particles (their volumes) fills the tank to the far
+    # wall too: the inner layers of the two end walls weigh the same (it was 18 % more)
+    m = solver.boundary_masses.double()
+    across = (b[:, 1] > 0) & (b[:, 1] < block.extent_y) & (b[:, 2] > block.floor)
+    near = across & (b[:, 0] < 0) & (b[:, 0] > -s)
+    far = across & (b[:, 0] > block.extent_x) & (b[:, 0] < block.extent_x + s)
+    assert float(m[far].mean()) == pytest.approx(float(m[near].mean()), rel=1e-5)

@@ -26,7 +26,7 @@ from torch import Tensor
 from torchfluid.sph.kernels import cubic_spline
 from torchfluid.sph.neighbors import Box, minimum_image, neighbor_pairs
 
-__all__ = ["boundary_volumes", "box_boundary_particles"]
+__all__ = ["boundary_volumes", "box_boundary_particles", "tank_interior"]
 
 
 def _side_samples(lo: float, hi: float, spacing: float) -> Tensor:
@@ -36,6 +36,19 @@ def _side_samples(lo: float, hi: float, spacing: float) -> Tensor:
     n = max(1, round((hi - lo) / spacing))
     step = spacing if abs(n * spacing - (hi - lo)) <= 1e-6 * spacing else (hi - lo) / n
     return lo + (torch.arange(n, dtype=torch.float64) + 0.5) * step
+
+
+def tank_interior(lo: Sequence[float], hi: Sequence[float], spacing: float) -> Tensor:
+    """(N, d) float64 rest lattice of the tank's interior, sampled along each axis as the walls
+    of :func:`box_boundary_particles` are (:func:`_side_samples`): the virtual fluid of
+    :func:`boundary_volumes`. Where ``spacing`` divides every side it is
+    :func:`~torchfluid.sph.state.lattice_block`'s.
+
+    >>> tank_interior((0.0, 0.0), (0.28, 0.1), 0.1).shape  # 3 steps across 0.28 m, 1 up
+    torch.Size([3, 2])
+    """
+    axes = [_side_samples(float(a), float(b), spacing) for a, b in zip(lo, hi, strict=True)]
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, len(lo))
 
 
 def _axis_coordinates(

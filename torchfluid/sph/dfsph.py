@@ -68,6 +68,7 @@ import torch
 from torch import Tensor
 
 from torchfluid.sph._compile import maybe_compile
+from torchfluid.sph.boundary import tank_interior
 from torchfluid.sph.kernels import cubic_spline, cubic_spline_grad_factor
 from torchfluid.sph.neighbors import minimum_image, neighbor_pairs, wrap_positions
 from torchfluid.sph.solver import (
@@ -80,7 +81,7 @@ from torchfluid.sph.solver import (
     gather_fields,
     pair_displacements,
 )
-from torchfluid.sph.state import FluidState, lattice_block
+from torchfluid.sph.state import FluidState
 
 __all__ = ["DFSPHSolver", "PressureTables", "density_rate", "pressure_acceleration"]
 
@@ -390,7 +391,7 @@ class DFSPHSolver(WCSPHSolver):
         if not self.wall_pressure:
             return torch.zeros(nb, device=self.device, dtype=self.dtype)
         x = self.boundary_positions.double().cpu()
-        interior = lattice_block(self.lo, self.hi, self.spacing, dtype=torch.float64)
+        interior = tank_interior(self.lo, self.hi, self.spacing)
         i, j = neighbor_pairs(x, interior, self.h, box=self.box)
         dx = minimum_image(x[i] - interior[j], self.box)
         w = cubic_spline(torch.linalg.vector_norm(dx, dim=-1), self.h, self.dim)

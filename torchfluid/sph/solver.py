@@ -53,7 +53,7 @@ from torch import Tensor
 from torchfluid.config import SPHConfig
 from torchfluid.errors import ConfigError, SimulationDiverged
 from torchfluid.sph._compile import maybe_compile
-from torchfluid.sph.boundary import boundary_volumes, box_boundary_particles
+from torchfluid.sph.boundary import boundary_volumes, box_boundary_particles, tank_interior
 from torchfluid.sph.kernels import cubic_spline, cubic_spline_and_grad_factor
 from torchfluid.sph.neighbors import (
     Box,
@@ -534,7 +534,7 @@ class WCSPHSolver:
             device=self.device,
             dtype=dtype,
         )
-        interior = lattice_block(self.lo, self.hi, self.spacing, dtype=torch.float64)
+        interior = tank_interior(self.lo, self.hi, self.spacing)
         volumes = boundary_volumes(
             self.boundary_positions.double().cpu(), self.h, self.box, virtual_fluid=interior
         )
