@@ -253,8 +253,9 @@ class HeightFieldConfig:
     regularization: float | Literal["auto"] = param(
         "auto",
         "Pentland (and the starts of lambert_fit and learned's plane): Tikhonov weight relative "
-        "to the light's largest transfer, per pixel^2: auto (0.002 at 128 px, scaled with the "
-        "frame's longer side^-2: waves 1.1 frame lengths long halved at any size) or a number.",
+        "to the light's largest transfer, per pixel^2: auto (0.002 up to 128 px, scaled with the "
+        "frame's longer side^-2 beyond: waves 1.1 frame lengths long halved at any larger "
+        "size) or a number.",
         gt=0.0,
     )
     fit_iterations: int = param(200, "lambert_fit: L-BFGS iterations per frame.", ge=1)

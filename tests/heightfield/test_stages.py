@@ -90,11 +90,11 @@ def test_pentland_and_lambert_fit_recover_waves_at_oblique_light(kind):
 
 
 def test_pentlands_auto_weight_reads_a_patch_alike_at_every_pixel_count():
-    """The same 1 m patch of gentle_waves at 64 and 256 px: the auto weight damps its waves
-    alike (the heights' scale within 2 %), where the 128 px weight of 0.002 fixed would read
-    the 256 px frames at 0.73 of the 128 px scale (and a 512 px patch at 0.38)."""
+    """The same 1 m patch of gentle_waves at 128 and 256 px: the auto weight damps its waves
+    alike (the heights' scale within 2 %), where the 128 px weight of 0.002 fixed reads the
+    256 px frames at 0.73 of the 128 px scale (and a 512 px patch at 0.38)."""
     gains = {}
-    for res in (64, 256):
+    for res in (128, 256):
         cfg, frames, truth = scene_chunk("gentle_waves", 45.0, res=res, frames=1)
         for weight in ("auto", 0.002):
             stage = build_stage(dataclasses.replace(
@@ -102,7 +102,8 @@ def test_pentlands_auto_weight_reads_a_patch_alike_at_every_pixel_count():
                                                      regularization=weight)))
             z = stage(frames)
             gains[res, weight] = float((z * truth).sum() / (truth * truth).sum())
-    assert gains[256, "auto"] == pytest.approx(gains[64, "auto"], rel=0.02)
+    assert gains[128, "auto"] == gains[128, 0.002]
+    assert gains[256, "auto"] == pytest.approx(gains[128, "auto"], rel=0.02)
     assert 0.75 < gains[256, "auto"] < 1.0
     assert gains[256, 0.002] < 0.8 * gains[256, "auto"]
 

@@ -16,10 +16,10 @@ zero-padded to twice their size so the periodic FFT does not wrap one border ont
 
 The weight damps the longest waves, which the frame holds least of and its borders and mean
 disturb most: a wave along the light is halved at ``|k| = sqrt(lambda)`` (radians a pixel).
-``auto`` (:func:`frame_regularization`) sets it for the frame's size, so that the same waves of
-the same patch are damped alike at any pixel count: waves 1.1 frame lengths long (its longer
-side) are halved. A fixed weight would damp a patch filmed at four times the pixels to a third
-of its heights.
+``auto`` (:func:`frame_regularization`) lowers it for frames larger than 128 px, so that the same
+waves of the same patch are damped alike at any larger pixel count (waves 1.1 frame lengths long,
+along its longer side, are halved): a fixed weight would read a patch filmed at four times the
+pixels at a third of its heights. Smaller frames keep the 128 px weight.
 
 The mean slope (the zero frequency of the gradient, e.g. a sloshing tank's tilt) is invisible to
 the Fourier inverse. With an absolute reflectance (the camera known: ``brightness: shading``) it is
@@ -54,19 +54,26 @@ MIN_PLANE_SLANT_SIN = NEAR_OVERHEAD_SIN
 #: fraction of the larger.
 PLANE_AGREEMENT = 0.5
 #: ``regularization: auto``: the Tikhonov weight of a frame whose longer side is
-#: :data:`REFERENCE_SIDE` pixels (waves 1.1 frame lengths long halved), scaled as ``side^-2``.
+#: :data:`REFERENCE_SIDE` pixels or fewer (waves 1.1 frame lengths long halved at that side);
+#: larger frames take it scaled as ``side^-2``.
 REFERENCE_REGULARIZATION = 0.002
 REFERENCE_SIDE = 128
 
 
 def frame_regularization(height: int, width: int) -> float:
     """The Tikhonov weight of ``heightfield.regularization: auto`` for (height, width) frames:
-    the same damping, in frame lengths, at every size.
+    from 128 px up, the same damping in frame lengths at every size.
 
-    >>> frame_regularization(128, 128), frame_regularization(256, 512) * 16
+    Smaller frames keep the 128 px weight: four times it at 64 px took the 64 px sph_tank's
+    heights from 3.3 to 4.2 mm (docs/BENCHMARKS.md, 'The same patch at other pixel counts').
+
+    >>> frame_regularization(64, 64), frame_regularization(128, 128)
     (0.002, 0.002)
+    >>> frame_regularization(256, 512) * 16
+    0.002
     """
-    return REFERENCE_REGULARIZATION * (REFERENCE_SIDE / max(height, width)) ** 2
+    side = max(height, width, REFERENCE_SIDE)
+    return REFERENCE_REGULARIZATION * (REFERENCE_SIDE / side) ** 2
 
 
 def pentland_sfs(
