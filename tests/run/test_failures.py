@@ -661,3 +661,22 @@ def test_global_options_go_before_or_after_the_command(capsys):
     for argv in (["--debug", "config", "nope.yaml"], ["config", "nope.yaml", "--debug"]):
         with pytest.raises(UserError, match="config file not found"):
             main(argv)
+
+
+def test_a_truth_measured_from_another_level_is_warned_about(tmp_path, caplog):
+    """Heights measured from the floor (0.5 m on waves of millimetres) would score hundreds of
+    times the truth's std; the run goes on, and says how the truth is read."""
+    truth = np.random.default_rng(0).normal(0.5, 0.003, (3, 1, 16, 16)).astype(np.float32)
+    np.savez(tmp_path / "t.npz", heights=truth)
+    args = ["heights", str(GENTLE), "--video", str(_video(tmp_path / "v.mp4")), "--out",
+            str(tmp_path / "h"), "--set", *TINY, "video.pixel_size=0.03125",
+            f"video.truth={tmp_path / 't.npz'}"]
+    with caplog.at_level("WARNING"):
+        assert main(args) == 0
+    warned = [r.getMessage() for r in caplog.records if "video.truth" in r.getMessage()]
+    assert len(warned) == 1 and "average 0.5 m" in warned[0]
+    np.savez(tmp_path / "t.npz", heights=truth - truth.mean())
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        assert main([*args[:5], str(tmp_path / "h2"), *args[6:]]) == 0
+    assert not [r for r in caplog.records if "video.truth" in r.getMessage()]

@@ -17,6 +17,7 @@ simulated scene; nothing for a video).
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +28,12 @@ from torch import Tensor
 
 from torchfluid.config import Config
 from torchfluid.errors import VideoError
+
+log = logging.getLogger(__name__)
+
+#: A truth whose mean lies this many of its standard deviations from zero is warned about: its
+#: heights are scored as heights above the mean water level.
+TRUTH_MEAN_WARN_STDS = 3.0
 
 #: The smallest frame side a run accepts, pixels (the two-scale split and the noise estimate
 #: need a few pixels around each one; ``scene.resolution`` has the same floor).
@@ -223,6 +230,13 @@ def _video_truth(video_cfg, info: SourceInfo):
     if bad:
         raise VideoError(f"video.truth {path}: {bad:,} heights of the selected frames are NaN or "
                          "inf; the truth must be finite wherever it is given")
+    mean, std = float(selected.mean(dtype=np.float64)), float(selected.std(dtype=np.float64))
+    if abs(mean) > TRUTH_MEAN_WARN_STDS * std:
+        log.warning(
+            "video.truth %s: its heights average %.3g m against a spread of %.3g m; they are "
+            "scored as heights above the mean water level (subtract the level they were "
+            "measured from)", path, mean, std,
+        )
     return selected
 
 
