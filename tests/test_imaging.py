@@ -105,7 +105,11 @@ def test_shading_reflectance_is_clipped_at_one_and_the_excess_reported():
     assert model.overbright_fraction(frames).tolist() == [2 / 16, 0.0]
     frames[0, 0, 0, :2] = 0.1 + 0.8 * OVERBRIGHT_REFLECTANCE * 0.999  # within the margin
     assert model.overbright_fraction(frames).tolist() == [0.0, 0.0]
-    assert ImageModel(Light(0.0, 45.0), 0.01, brightness="mean").overbright_fraction(frames) is None
+    mean_mode = ImageModel(Light(0.0, 45.0), 0.01, brightness="mean")
+    assert mean_mode.overbright_fraction(frames).tolist() == [0.0, 0.0]
+    frames[1, 0, 1, :4] = 1.0  # clipped by the sensor: counted in every mode
+    assert mean_mode.overbright_fraction(frames).tolist() == [0.0, 4 / 16]
+    assert model.overbright_fraction(frames).tolist() == [0.0, 4 / 16]
 
 
 def test_checks_name_what_is_wrong():

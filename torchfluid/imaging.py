@@ -104,6 +104,20 @@ def encode_tone(linear: torch.Tensor, gamma: float | str) -> torch.Tensor:
 #: Reflectance above which a pixel is brighter than a Lambertian surface can be
 #: (``R = n . l <= 1``), with 2 % for sensor noise.
 OVERBRIGHT_REFLECTANCE = 1.02
+#: A pixel at or above this brightness (250 of 255) is clipped by the sensor, its true
+#: brightness unknown (a sun glint, an exposure too long); a codec brings a clipped 255 back a
+#: code or two lower (an H.264 or MPEG-4 file: 254).
+CLIPPED_BRIGHTNESS = 250 / 255
+
+
+def clipped_fraction(frames: torch.Tensor) -> torch.Tensor:
+    """(T,) share of each of (T, 1, H, W) frames' pixels at the sensor's ceiling
+    (:data:`CLIPPED_BRIGHTNESS`).
+
+    >>> clipped_fraction(torch.tensor([1.0, 0.5, 0.996, 0.2]).view(1, 1, 2, 2)).tolist()
+    [0.5]
+    """
+    return (frames >= CLIPPED_BRIGHTNESS).float().mean(dim=(1, 2, 3))
 
 
 @dataclass(frozen=True)
@@ -453,17 +467,22 @@ class ImageModel:
         r = self._reflectance(frames)
         return r.clamp(max=1.0) if self.brightness == "shading" else r
 
-    def overbright_fraction(self, frames: torch.Tensor) -> torch.Tensor | None:
-        """(T,) share of each frame's pixels whose reflectance exceeds ``OVERBRIGHT_REFLECTANCE``
-        (specular highlights, or a camera model that is not the camera's); None unless
-        ``shading``: the other modes have no absolute scale.
+    def overbright_fraction(self, frames: torch.Tensor) -> torch.Tensor:
+        """(T,) share of each frame's pixels brighter than the model can explain: clipped by
+        the sensor (:func:`clipped_fraction`; a glint, an exposure too long) in every mode, and
+        with ``shading`` also those whose reflectance exceeds ``OVERBRIGHT_REFLECTANCE``
+        (specular highlights, or a camera model that is not the camera's); the other modes have
+        no absolute scale for that.
 
         >>> frames = torch.full((2, 1, 2, 2), 0.5)
-        >>> frames[0, 0, 0, 0] = 1.0
+        >>> frames[0, 0, 0, 0] = 0.95
         >>> model = ImageModel(Light(), 0.01, albedo=0.8, ambient=0.1, brightness="shading")
-        >>> model.overbright_fraction(frames)  # (1 - 0.1) / 0.8 > 1.02 in one pixel of four
+        >>> model.overbright_fraction(frames)  # (0.95 - 0.1) / 0.8 > 1.02 in one pixel of four
         tensor([0.2500, 0.0000])
+        >>> ImageModel(Light(), 0.01, brightness="mean").overbright_fraction(frames).tolist()
+        [0.0, 0.0]
         """
-        if self.brightness != "shading":
-            return None
-        return (self._reflectance(frames) > OVERBRIGHT_REFLECTANCE).float().mean(dim=(1, 2, 3))
+        bright = frames >= CLIPPED_BRIGHTNESS
+        if self.brightness == "shading":
+            bright = bright | (self._reflectance(frames) > OVERBRIGHT_REFLECTANCE)
+        return bright.float().mean(dim=(1, 2, 3))

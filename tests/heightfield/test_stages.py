@@ -198,4 +198,4 @@ def test_shading_reflectance_is_clipped_at_one_and_the_excess_reported():
     assert float(stage.model.reflectance(frames).max()) == 1.0
     assert stage.overbright_fraction(frames).tolist() == [2 / 16, 0.0]
     mean_mode = Flat(ImageModel(Light(0.0, 45.0), 0.01, brightness="mean"))
-    assert mean_mode.overbright_fraction(frames) is None
+    assert mean_mode.overbright_fraction(frames).tolist() == [0.0, 0.0]  # nothing clipped

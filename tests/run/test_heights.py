@@ -1,6 +1,7 @@
 """``torchfluid heights``: run dir, npz, metrics and TensorBoard; video input; ``bench sfs``."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,6 +14,8 @@ from torchfluid.io.video import write_video
 from torchfluid.render.views import CAPTION_HEIGHT
 from torchfluid.run import run_heights
 from torchfluid.scenes import build_scene
+
+GENTLE = Path(__file__).resolve().parents[2] / "configs" / "gentle_waves.yaml"
 
 
 def test_synthetic_run_writes_everything(tmp_path):
@@ -46,6 +49,25 @@ def test_synthetic_run_writes_everything(tmp_path):
     assert (image.height, image.width) == (CAPTION_HEIGHT + 256, 4 * 256 + 3 * 4)
     assert [e.step for e in events.Scalars("summary/height_rmse_mean")] == list(range(5))
     assert not [t for t in events.Tags()["scalars"] if t.startswith("hparam")]
+
+
+def test_a_video_clipped_by_its_sensor_is_warned_about_without_a_camera(tmp_path):
+    """An exposure that clips (the frames x1.4, a tenth of the pixels at 255): with the albedo
+    read from the frames nothing shows how bright a surface may be, but the sensor's ceiling
+    does. Without clipping: no warning."""
+    cfg = load_config(None, ["scene.resolution=16", "scene.frames=3", "light.slant_deg=45"])
+    scene = build_scene(cfg)
+    frames = scene.render(scene.heights())
+    counts = {}
+    for name, gain in (("clipped", 1.4), ("plain", 1.0)):
+        write_video(tmp_path / f"{name}.avi", (gain * frames).clamp(max=1.0), fps=scene.fps)
+        run = tmp_path / f"run_{name}"
+        assert main(["-q", "heights", str(GENTLE), "--video", str(tmp_path / f"{name}.avi"),
+                     "--out", str(run), "--set", "video.pixel_size=0.0625"]) == 0
+        summary = json.loads((run / "metrics.json").read_text())["summary"]
+        counts[name] = (summary["overbright_frames"], summary["warnings"])
+    assert counts["clipped"][0] == 3 and "clipped by the sensor" in counts["clipped"][1][0]
+    assert counts["plain"] == (0, [])
 
 
 def test_video_input_run_has_no_ground_truth(tmp_path):

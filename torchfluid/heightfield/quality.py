@@ -8,9 +8,10 @@ in one frozen :class:`FrameQuality` per chunk and carried with its height fields
   (a dropped frame), non-finite pixels or heights. Its heights are discarded; the
   previous targets are held still.
 * **over-bright** (:func:`is_overbright`): more than :data:`OVERBRIGHT_WARN_FRACTION` of the pixels
-  brighter than a Lambertian surface can be (reflectance above
-  :data:`~torchfluid.imaging.OVERBRIGHT_REFLECTANCE`,
-  with the camera model known): specular highlights. Measured by the stage's image model.
+  clipped by the sensor (:func:`~torchfluid.imaging.clipped_fraction`: glints, an exposure that
+  clips) or, with the camera model known, brighter than a Lambertian surface can be (reflectance
+  above :data:`~torchfluid.imaging.OVERBRIGHT_REFLECTANCE`): specular highlights. Measured by the
+  stage (:meth:`~torchfluid.heightfield.stage.HeightFieldStage.overbright_fraction`).
 * **noisy** (:func:`is_noisy`): brightness varies by less than :data:`NOISY_SIGNAL_TO_NOISE` times
   the sensor noise (Immerkaer 1996, :func:`noise_sigma`).
 
@@ -168,10 +169,11 @@ def overbright_warning(fractions: list[float], frames: int) -> str:
     """The run's warning for the over-bright ``fractions`` among ``frames`` frames."""
     return (
         f"{len(fractions)} of {frames} frames have more than {100 * OVERBRIGHT_WARN_FRACTION:g} % "
-        f"of their pixels (up to {100 * max(fractions):.1f} %) brighter than a Lambertian surface "
-        f"can be (reflectance > {OVERBRIGHT_REFLECTANCE:g}): specular highlights, or an albedo or "
-        "ambient that is not the camera's; their reflectance is clipped to 1, the heights there "
-        "are unreliable, and those frames guide the fluid without the interior flow"
+        f"of their pixels (up to {100 * max(fractions):.1f} %) clipped by the sensor or brighter "
+        f"than a Lambertian surface can be (reflectance > {OVERBRIGHT_REFLECTANCE:g}): glints, "
+        "specular highlights, an exposure that clips, or an albedo or ambient that is not the "
+        "camera's; the heights there are unreliable, and those frames guide the fluid without "
+        "the interior flow"
     )
 
 
@@ -187,9 +189,9 @@ def noisy_warning(ratios: list[float], frames: int) -> str:
 def first_overbright_note(frame: int, fraction: float) -> str:
     """What is printed at the first over-bright frame of a run."""
     return (
-        f"frame {frame}: {100 * fraction:.1f} % of the pixels are brighter than a Lambertian "
-        f"surface can be (reflectance > {OVERBRIGHT_REFLECTANCE:g}), clipped to 1; later frames "
-        "are counted in summary.overbright_frames"
+        f"frame {frame}: {100 * fraction:.1f} % of the pixels are clipped by the sensor or "
+        f"brighter than a Lambertian surface can be (reflectance > {OVERBRIGHT_REFLECTANCE:g}); "
+        "later frames are counted in summary.overbright_frames"
     )
 
 

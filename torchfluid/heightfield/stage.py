@@ -12,7 +12,7 @@ from torch import nn
 
 from torchfluid.config import Config
 from torchfluid.errors import ConfigError
-from torchfluid.imaging import NEAR_OVERHEAD_SIN, ImageModel, check_frames
+from torchfluid.imaging import NEAR_OVERHEAD_SIN, ImageModel, check_frames, clipped_fraction
 
 StageBuilder = Callable[[Config], "HeightFieldStage"]
 
@@ -114,9 +114,10 @@ class HeightFieldStage(nn.Module, ABC):
         return z - z.mean(dim=(-2, -1), keepdim=True)
 
     def overbright_fraction(self, frames: torch.Tensor) -> torch.Tensor | None:
-        """(T,) share of each frame's pixels brighter than the stage's image model allows, or
-        None when the stage has no such model (see :class:`ShadingStage`)."""
-        return None
+        """(T,) share of each frame's pixels brighter than the stage can read: those the sensor
+        clipped (:func:`~torchfluid.imaging.clipped_fraction`), and for a
+        :class:`ShadingStage` those brighter than its image model allows."""
+        return clipped_fraction(frames)
 
     def extra_repr(self) -> str:
         return f"pixel_size={self.pixel_size:g}, height_scale={self.height_scale:g}"
@@ -143,7 +144,7 @@ class ShadingStage(HeightFieldStage):
 
     def overbright_fraction(self, frames: torch.Tensor) -> torch.Tensor | None:
         """(T,) share of each frame's pixels brighter than the image model allows
-        (:meth:`~torchfluid.imaging.ImageModel.overbright_fraction`); ``shading`` mode only."""
+        (:meth:`~torchfluid.imaging.ImageModel.overbright_fraction`)."""
         return self.model.overbright_fraction(frames)
 
     def extra_repr(self) -> str:
