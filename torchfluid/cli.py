@@ -240,7 +240,7 @@ def _naming_the_other_kind(path: str | None, other: str):
 
 def _run_check(kind: str, args: argparse.Namespace) -> int:
     from torchfluid import checks
-    from torchfluid.runtime import resolve_device, write_json
+    from torchfluid.runtime import check_file_target, resolve_device, write_json
 
     checks.load_all()
     table = checks.VALIDATIONS if kind == "validate" else checks.BENCHMARKS
@@ -250,6 +250,8 @@ def _run_check(kind: str, args: argparse.Namespace) -> int:
     if args.name not in table:
         names = ", ".join(sorted(table))
         raise UserError(f"unknown {kind} name {args.name!r}; choose one of: {names}")
+    if args.json:
+        check_file_target(args.json)  # before the work, not after it
     result = table[args.name](args.quick, resolve_device(args.device))
     result = {"name": args.name, **result}
     if args.json:

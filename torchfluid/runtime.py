@@ -285,6 +285,26 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+def check_file_target(path: str | Path) -> Path:
+    """``path`` as a file to write later, checked now so that long work is not done for
+    nothing: not a folder, a device, a pipe or a socket, and no file where a folder of its path
+    should be (nothing is created).
+
+    Raises:
+        UserError: ``path`` is not a regular file where it exists.
+        NotADirectoryError: a file stands where a folder of the path should be.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_file():
+        what = "a folder" if path.is_dir() else "not a regular file (a device, pipe or socket)"
+        raise UserError(f"{path} is {what}; give the path of a file to write")
+    parent = next((p for p in path.parents if p.exists()), None)
+    if parent is not None and not parent.is_dir():
+        raise NotADirectoryError(errno.ENOTDIR, "Not a directory (a file is in the way)",
+                                 str(parent))
+    return path
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` only if the block succeeds.
@@ -295,15 +315,8 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         UserError: ``path`` is a folder, a device, a pipe or a socket (the rename would replace
             it, ``/dev/null`` included).
     """
-    path = Path(path)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-    except FileExistsError as exc:  # a file stands where a folder of the path should be
-        raise NotADirectoryError(errno.ENOTDIR, "Not a directory (a file is in the way)",
-                                 exc.filename) from None
-    if path.exists() and not path.is_file():
-        what = "a folder" if path.is_dir() else "not a regular file (a device, pipe or socket)"
-        raise UserError(f"{path} is {what}; give the path of a file to write")
+    path = check_file_target(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)

@@ -600,6 +600,21 @@ def test_a_file_written_onto_a_folder_or_a_device_is_refused_and_the_device_stay
     assert fifo.is_fifo() and sorted(p.name for p in tmp_path.iterdir()) == ["out.json"]
 
 
+def test_a_bad_json_target_is_refused_before_the_benchmark_runs(tmp_path, capsys, monkeypatch):
+    from torchfluid import checks
+
+    checks.load_all()
+    ran = []
+    monkeypatch.setitem(checks.BENCHMARKS, "sfs", lambda quick, device: ran.append(1) or {})
+    blocker = _write(tmp_path / "file", b"x")
+    for target in (tmp_path, blocker / "out.json"):
+        assert main(["bench", "sfs", "--quick", "--json", str(target)]) == 2
+        assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    assert ran == []
+    assert main(["bench", "sfs", "--quick", "--json", str(tmp_path / "ok.json")]) == 0
+    assert ran == [1] and (tmp_path / "ok.json").is_file()
+
+
 # --------------------------------------------------------------------------- resume
 
 
