@@ -59,6 +59,10 @@ def test_train_config_errors(tmp_path, capsys):
     for key in ("seed", "validation.seed"):
         with pytest.raises(ConfigError, match=f"{key} = -1 is out of range: it must be >= 0"):
             load_train_config(TINY, [f"{key}=-1"])
+    for setting, key in (("data.sizes=[100000]", r"data.sizes\[0\]"),
+                         ("validation.size=5000", "validation.size")):
+        with pytest.raises(ConfigError, match=f"{key} = .* is out of range: it must be <= 4096"):
+            load_train_config(TINY, [setting])
     assert main(["train", str(TINY), "--set", "model.frames=2"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "model.frames = 2 must be odd" in err[0]

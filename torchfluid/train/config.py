@@ -58,7 +58,7 @@ class DataConfig:
                        ge=1)
     sizes: tuple[int, ...] = param(
         (48, 64, 96), "Image sides drawn per step (height and width separately), pixels.", ge=16,
-        nonempty=True,
+        le=4096, nonempty=True,
     )
     wavelength_px: tuple[float, ...] = param(
         WAVELENGTH_PX, "[min, max] peak wavelength, pixels (log-uniform).", length=2, gt=0.0,
@@ -151,11 +151,11 @@ class ValidationConfig:
     families: tuple[str, ...] = param(HELD_OUT_FAMILIES, "Held-out families validated on.",
                                       choices=FAMILIES)
     samples: int = param(6, "Draws per family.", ge=1)
-    size: int = param(96, "Image side of the family draws, pixels.", ge=16)
+    size: int = param(96, "Image side of the family draws, pixels.", ge=16, le=4096)
     scenes: tuple[str, ...] = param(ANALYTIC_SCENES, "Analytic scenes validated on.",
                                     choices=ANALYTIC_SCENES)
     scene_frames: int = param(3, "Frames per analytic scene.", ge=1)
-    scene_resolution: int = param(128, "Resolution of the analytic scenes.", ge=16)
+    scene_resolution: int = param(128, "Resolution of the analytic scenes.", ge=16, le=4096)
     slant_deg: float = param(45.0, "Slant of the validation light, degrees (the bench's oblique).",
                              ge=0.0, lt=90.0)
     tilts_deg: tuple[float, ...] = param(
