@@ -600,6 +600,15 @@ def test_a_file_written_onto_a_folder_or_a_device_is_refused_and_the_device_stay
     assert fifo.is_fifo() and sorted(p.name for p in tmp_path.iterdir()) == ["out.json"]
 
 
+def test_a_run_name_that_leaves_runs_is_refused(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for name in (str(tmp_path / "elsewhere"), "../up"):
+        assert main(["reconstruct", str(GENTLE), "--set", *TINY[:2], f"name={name}"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "must be a relative name under runs/" in err[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
 def test_a_bad_json_target_is_refused_before_the_benchmark_runs(tmp_path, capsys, monkeypatch):
     from torchfluid import checks
 

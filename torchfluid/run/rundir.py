@@ -33,7 +33,18 @@ RESERVE_BYTES = 1 << 20
 
 
 def default_run_dir(name: str) -> Path:
-    """``runs/<name>/<timestamp>/``, numbered when that exists already."""
+    """``runs/<name>/<timestamp>/``, numbered when that exists already.
+
+    Raises:
+        UserError: ``name`` is empty, absolute or climbs out of ``runs/`` (``..``): a run
+            elsewhere takes ``--out``.
+    """
+    parts = Path(name).parts
+    if not parts or Path(name).is_absolute() or ".." in parts:
+        raise UserError(
+            f"name = {name!r} must be a relative name under runs/ (no leading /, no '..'); "
+            "give --out DIR for a run directory elsewhere"
+        )
     stamp = datetime.now().strftime("%Y-%m-%d_%H%M%S")
     path = Path("runs") / name / stamp
     n = 1
