@@ -223,8 +223,8 @@ class VideoConfig:
     truth: str | None = param(
         None,
         "Ground truth of the video: an .npz with 'heights' (T, 1, H, W) in metres relative to "
-        "the rest level, one per frame of the file (video.start/stop/step pick from it too), at "
-        "the frame size handed out; the run is then scored as a synthetic scene is.",
+        "the mean water level, one per frame of the file (video.start/stop/step pick from it "
+        "too), at the frame size handed out; the run is then scored as a synthetic scene is.",
     )
     camera: CameraConfig = section(CameraConfig, "The video's camera (its tone curve, albedo...).")
 
@@ -562,7 +562,7 @@ class RenderConfig:
     )
     view_exaggeration: float = param(
         4.0,
-        "Perspective view: heights about the rest level shown this many times (1 = true scale).",
+        "Perspective view: heights about the still level shown this many times (1 = true scale).",
         gt=0.0,
     )
 

@@ -92,7 +92,7 @@ PAIR_SKIN = 0.15
 
 @dataclass(frozen=True)
 class HeightFields:
-    """Height fields of a chunk of frames, (T, 1, H, W) metres relative to the rest level, the
+    """Height fields of a chunk of frames, (T, 1, H, W) metres relative to the still level, the
     quality of each frame, how well the heights explain the frames, and the wall time the pass
     took per frame.
 
@@ -281,7 +281,8 @@ class FrameResult:
         problem: why the frame could not guide the fluid (its previous targets were held), or
             None.
         trusted: whether its heights were trusted (the interior flow guided the fluid).
-        overbright_fraction: its share of over-bright pixels, or None (not measured).
+        overbright_fraction: its share of over-bright pixels (clipped, or brighter than the
+            camera allows), or None (not measured).
         signal_to_noise: its brightness std over sensor noise, or None (not measured).
         notes: what to tell the user about this frame (a held frame, the first over-bright or
             noisy one).

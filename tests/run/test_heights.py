@@ -38,7 +38,7 @@ def test_synthetic_run_writes_everything(tmp_path):
     metrics = json.loads((run / "metrics.json").read_text())
     assert len(metrics["frames"]) == 5 and metrics["summary"]["height_corr_mean"] > 0.5
     assert metrics["summary"]["warnings"] == [] and metrics["summary"]["overbright_frames"] == 0
-    assert all(r["overbright_fraction"] is not None for r in metrics["frames"])  # shading mode
+    assert all(r["overbright_fraction"] == 0.0 for r in metrics["frames"])
     assert load_config(run / "config.yaml").heightfield.stage == "pentland"
     events = EventAccumulator(str(run), size_guidance={"images": 0}).Reload()
     assert len(events.Images("frames/input_height_low_high")) == 5

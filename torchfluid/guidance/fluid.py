@@ -88,9 +88,10 @@ class FluidBlock:
         side = min(extent_x, extent_y)
         n = max(2, round(side / spacing))
         if keep_depth:
+            # the layers' step is the cubic step squeezed by a stretch along the longer side
             tiling = [
                 k for k in range(max(2, n // 2), 2 * n + 1)
-                if abs(round(depth * k / side) * side / k - depth) <= 0.01 * depth
+                if abs(_tiled_depth(extent_x, extent_y, side / k, depth) - depth) <= 0.01 * depth
             ]
             fine_enough = [k for k in tiling if side / k <= spacing * (1 + 1e-9)]
             if fine_enough:
@@ -100,15 +101,14 @@ class FluidBlock:
         if max_spacing is not None:
             n = max(n, math.ceil(side / max_spacing))
         s = side / n
-        layers = max(2, round(depth / s))
-        if layers * s > 10 * max(extent_x, extent_y):
+        tiled = _tiled_depth(extent_x, extent_y, s, depth)
+        if tiled > 10 * max(extent_x, extent_y):
             raise ConfigError(
-                f"fluid depth {layers * s:.3g} m is more than 10 times the "
+                f"fluid depth {tiled:.3g} m is more than 10 times the "
                 f"{max(extent_x, extent_y):.3g} m patch (the frame's pixels times "
                 "video.pixel_size): check video.pixel_size, or fluid.depth"
             )
-        sz = _layer_spacing(extent_x, extent_y, s)
-        return cls(extent_x, extent_y, s, layers * sz, rest_level, smoothing_ratio, periodic)
+        return cls(extent_x, extent_y, s, tiled, rest_level, smoothing_ratio, periodic)
 
     def counts(self) -> tuple[int, int, int]:
         """Particles along x, y and z: ``round(extent / spacing)`` per side (the target grid's
@@ -209,6 +209,13 @@ class FluidBlock:
                                        strict=True)]
         grid = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 3)
         return grid.to(device=device, dtype=dtype)
+
+
+def _tiled_depth(extent_x: float, extent_y: float, spacing: float, depth: float) -> float:
+    """The depth of whole layers (at least two) nearest ``depth`` under a patch tiled at
+    ``spacing`` (the layers' step :func:`_layer_spacing`)."""
+    sz = _layer_spacing(extent_x, extent_y, spacing)
+    return max(2, round(depth / sz)) * sz
 
 
 def _layer_spacing(extent_x: float, extent_y: float, spacing: float) -> float:

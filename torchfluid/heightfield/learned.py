@@ -414,11 +414,18 @@ class LearnedStage(HeightFieldStage):
                  else self.light)
         if light is None:
             return z
-        shares = self.model.overbright_fraction(frames)
         return with_agreed_mean_slope(
             z, self.model.reflectance(frames), light, self.regularization,
-            None if shares is None else shares <= OVERBRIGHT_WARN_FRACTION,
+            self.model.overbright_fraction(frames) <= OVERBRIGHT_WARN_FRACTION,
         )
+
+    def overbright_fraction(self, frames: torch.Tensor) -> torch.Tensor:
+        """(T,) share of each frame's pixels brighter than the camera allows (its
+        :class:`~torchfluid.imaging.ImageModel`'s, when it has one), else those the sensor
+        clipped."""
+        if self.model is None:
+            return super().overbright_fraction(frames)
+        return self.model.overbright_fraction(frames)
 
     def estimated_light(
         self, windows: torch.Tensor, each: sfs_net.LightEstimate | None = None

@@ -118,8 +118,9 @@ class FrameQuality:
 
     Attributes:
         problems: per frame, why it cannot guide the fluid (:func:`frame_problem`), or None.
-        overbright: (T,) share of over-bright pixels per frame, or None where the image model has
-            no absolute scale (``heightfield.brightness`` other than ``shading``).
+        overbright: (T,) share of over-bright pixels per frame (the stage's
+            :meth:`~torchfluid.heightfield.stage.HeightFieldStage.overbright_fraction`), or None
+            where it was not measured.
         signal_to_noise: (T,) brightness std over sensor noise per frame.
     """
 

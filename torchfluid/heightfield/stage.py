@@ -113,7 +113,7 @@ class HeightFieldStage(nn.Module, ABC):
         z = self.estimate(frames) * (self.pixel_size * self.height_scale)
         return z - z.mean(dim=(-2, -1), keepdim=True)
 
-    def overbright_fraction(self, frames: torch.Tensor) -> torch.Tensor | None:
+    def overbright_fraction(self, frames: torch.Tensor) -> torch.Tensor:
         """(T,) share of each frame's pixels brighter than the stage can read: those the sensor
         clipped (:func:`~torchfluid.imaging.clipped_fraction`), and for a
         :class:`ShadingStage` those brighter than its image model allows."""
@@ -142,7 +142,7 @@ class ShadingStage(HeightFieldStage):
         super().__init__(model.pixel_size, height_scale)
         self.model = model
 
-    def overbright_fraction(self, frames: torch.Tensor) -> torch.Tensor | None:
+    def overbright_fraction(self, frames: torch.Tensor) -> torch.Tensor:
         """(T,) share of each frame's pixels brighter than the image model allows
         (:meth:`~torchfluid.imaging.ImageModel.overbright_fraction`)."""
         return self.model.overbright_fraction(frames)

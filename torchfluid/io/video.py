@@ -43,7 +43,8 @@ import torch  # noqa: E402
 from torchfluid.errors import VideoError  # noqa: E402
 from torchfluid.runtime import atomic_path  # noqa: E402
 
-# as do OpenCV's image decoders ("IHDR chunk shall be first"), whoever imported cv2 first
+# OpenCV's image decoders print their own diagnostics too ("IHDR chunk shall be first"),
+# whichever module imported cv2 first; our errors say it all.
 cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
 
 log = logging.getLogger(__name__)

@@ -6,7 +6,7 @@ Every view of a frame needs the same few facts about the water patch, held by a 
 
 The perspective view (the paper's Fig. 3) drapes the video frame over the reconstructed surface
 (``render.view_shading: textured``), lit by the scene's light so that the relief shows in the
-shading, with the heights exaggerated ``render.view_exaggeration`` times about the rest level:
+shading, with the heights exaggerated ``render.view_exaggeration`` times about the still level:
 every particle is lifted with the surface above it, ``z + (e - 1) (s(x, y) - rest)``, ``s`` the
 fluid's surface (as the metrics measure it, at the target columns), so the particles keep their
 spacing and the waves grow ``e`` times.
@@ -157,7 +157,7 @@ def render_perspective(
     """(3, h, w) the configured perspective view of the fluid (``render.view_*``),
     :data:`PERSPECTIVE_SIZE` pixels on its long side, shaded ``render.view_shading``
     (``textured``: the frame on the surface), the heights exaggerated
-    ``render.view_exaggeration`` times about the rest level along ``surface`` (the fluid's
+    ``render.view_exaggeration`` times about the still level along ``surface`` (the fluid's
     surface heights, (1, ny, nx) over the patch, :func:`exaggerate`; None: not exaggerated)."""
     cfg = dataclasses.replace(view.cfg, shading=view.cfg.view_shading)
     height, width = frame.shape[-2:]

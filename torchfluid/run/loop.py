@@ -294,8 +294,7 @@ class ReconstructionRun:
         """
         p, rec = self.progress, self.rec
         frame = chunk.frames[k]
-        levels = p.state.target_offset, p.state.still_level
-        static = p.state.static_positions
+        offset, level, static = p.state.target_offset, p.state.still_level, p.state.static_positions
         with self.clock("guided_sph"):
             state, result = rec.reconstruct_frame(p.state, frame, fields, k)
         for text in result.notes:
@@ -303,19 +302,18 @@ class ReconstructionRun:
         p.state = state
         times = {"heightfield": fields.seconds_per_frame, "io": 0.0, **self.clock.take()}
         with self.clock("io"):
-            self.writer.submit(self._finish_frame, chunk, fields, k, result, levels, static,
-                               times)
+            self.writer.submit(self._finish_frame, chunk, fields, k, result, offset, level,
+                               static, times)
             self.write_metrics("in_progress")
             every = self.cfg.output.checkpoint_every
             if every and p.frames_done % every == 0:
                 self.checkpoint()
 
     def _finish_frame(
-        self, chunk: Chunk, fields: HeightFields, k: int, result: FrameResult,
-        levels: tuple[float, float], static: Tensor, times: dict[str, float],
+        self, chunk: Chunk, fields: HeightFields, k: int, result: FrameResult, offset: float,
+        still_level: float, static: Tensor, times: dict[str, float],
     ) -> None:
-        """A simulated frame's mesh, metrics row, views, files and events (a writer job);
-        ``levels`` are the state's target offset and still level."""
+        """A simulated frame's mesh, metrics row, views, files and events (a writer job)."""
         p, rec, clock = self.progress, self.rec, self.finish_clock
         frame, index = chunk.frames[k], result.frame
         mesh = None
@@ -325,8 +323,8 @@ class ReconstructionRun:
         with clock("metrics"):
             truth_k = None if chunk.heights is None else chunk.heights[k]
             row = frame_metrics(
-                rec, result, *levels, truth_k, fields.low[k], self.truth.particles(index), static,
-                self.material, mesh,
+                rec, result, offset, still_level, truth_k, fields.low[k],
+                self.truth.particles(index), static, self.material, mesh,
             )
         top, perspective = None, None
         if self.outputs.wants_top_view(index):

@@ -86,9 +86,8 @@ def frame_metrics(
     (``output.meshes``) is scored as the fluid's surface is, at the target columns: its top
     against the ground truth (``mesh_surface_rmse``, over the columns it covers).
     """
-    rest = still_level
-    surface = result.surface - rest
-    target_z = rec.target_surface(result.targets, target_offset) - rest
+    surface = result.surface - still_level
+    target_z = rec.target_surface(result.targets, target_offset) - still_level
     last = result.steps[-1]
     row: dict[str, Any] = {
         "frame": result.frame,
@@ -125,7 +124,7 @@ def frame_metrics(
             row["heightfield_rmse"] = float(rmse(rec.at_columns(low), gt))
         row["truth_std"] = float(gt.double().std(unbiased=False))
         if mesh is not None:
-            top = rec.mesh_surface(mesh) - rest
+            top = rec.mesh_surface(mesh) - still_level
             covered = ~top.isnan()
             if bool(covered.any()):
                 row["mesh_surface_rmse"] = float(rmse(top[covered], gt[covered].to(top)))

@@ -68,6 +68,7 @@ class SphTankScene(Scene):
         self._positions: Tensor | None = None  # (T, N, 3)
         self._heights: Tensor | None = None  # (T, 1, H, W)
         self._initial: Tensor | None = None
+        self._still = 0.0  # z of the settled fluid's mean surface, which the heights start from
 
     # ------------------------------------------------------------------ simulation
 
@@ -103,6 +104,7 @@ class SphTankScene(Scene):
         positions, heights = [], []
         # heights above the settled fluid's mean level, as a reconstruction reckons its own
         still = b.surface(state.positions, pixels).mean()
+        self._still = float(still)
         for k in range(self.frames):
             if k > 0:
                 state, cache, _ = solver.advance(
@@ -169,6 +171,7 @@ class SphTankScene(Scene):
             "initial_positions": self._initial.numpy(),
             "spacing": np.float64(self.block.spacing),
             "rest_level": np.float64(self.block.rest_level),
+            "still_level": np.float64(self._still),
         }
 
 

@@ -31,7 +31,8 @@ def write_scene(cfg: Config, out_dir: str | Path, progress: bool = True) -> Path
 
     * ``video.mp4`` -- the rendered frames (mp4v, lossy);
     * ``frames/000000.png ...`` -- the same frames, lossless 8-bit (when ``scene.write_frames``);
-    * ``ground_truth.npz`` -- ``heights`` (T, 1, H, W) float32 metres relative to the rest level,
+    * ``ground_truth.npz`` -- ``heights`` (T, 1, H, W) float32 metres relative to the mean water
+      level (a simulated scene's: its settled fluid's mean surface),
       ``times`` (T,) s, ``x`` (W,) and ``y`` (H,) pixel centres in metres, ``pixel_size``,
       ``extent``, ``fps``, ``light_tilt_deg``, ``light_slant_deg``, ``albedo``, ``ambient``,
       ``kind``, plus the scene's :meth:`~torchfluid.scenes.base.Scene.ground_truth_extras`;

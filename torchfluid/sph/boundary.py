@@ -56,10 +56,9 @@ def _axis_coordinates(
 ) -> tuple[Tensor, Tensor]:
     """Coordinates along one axis (float64) and whether each lies in a wall layer.
 
-    Along a wall the samples tile the whole side evenly (:func:`_side_samples`; whole steps of
-    ``spacing`` that stop short of ``hi`` left the floor and walls a hole up to two spacings
-    wide at the upper wall, under the fluid where it tiles that side evenly); across it the
-    layers are ``spacing`` apart."""
+    Along a wall the samples tile the whole side evenly (:func:`_side_samples`), as the fluid's
+    columns do, so that no stretch of floor or wall next to the fluid is left without samples
+    where ``spacing`` does not divide the side; across it the layers are ``spacing`` apart."""
     if periodic:
         n = max(1, round((hi - lo) / spacing))
         step = (hi - lo) / n
