@@ -425,10 +425,11 @@ class GuidanceConfig:
         "surface velocity linear wave theory pairs with dz/dt, over the fluid's depth).",
     )
     w_flow: float = param(
-        40.0,
+        80.0,
         "Interior flow guidance rate, 1/s: every particle relaxes towards the linear potential "
         "flow that brings the fluid's surface onto the frame's targets in one frame interval "
-        "(torchfluid.guidance.flow; 0: off, the paper).",
+        "(torchfluid.guidance.flow; 0: off, the paper). 80/s reaches 96 % of the flow within a "
+        "frame at 25 fps (40/s: 80 %).",
         ge=0.0,
     )
     dt: float | Literal["auto"] = param(
