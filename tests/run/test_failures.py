@@ -122,6 +122,10 @@ BAD_INPUTS = {
         lambda d: ["--video", str(_video(d / "v.mp4")), "--set",
                    f"video.truth={_truth(d / 't.npz', dtype=np.complex64)}"],
         "is not an .npz of numbers holding 'heights' (T, 1, H, W) (ValueError)"),
+    "truth shorter than an image folder": (
+        lambda d: ["--video", str(_images(d / "imgs", [(16, 16)] * 3)), "--set",
+                   f"video.truth={_truth(d / 't.npz', frames=2)}"],
+        "holds the heights of 2 selected frames, but the video hands out 3"),
     "truth missing": (
         lambda d: ["--video", str(_video(d / "v.mp4")), "--set", f"video.truth={d / 'no.npz'}"],
         "video.truth not found"),

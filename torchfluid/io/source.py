@@ -179,6 +179,12 @@ def _video_source(cfg: Config) -> Source:
         synthetic=False,
     )
     truth = None if cfg.video.truth is None else _video_truth(cfg.video, info)
+    # an image folder's count is exact (a video file's is the container's say-so)
+    if truth is not None and video.kind != "video" and truth.shape[0] < (info.frames or 0):
+        raise VideoError(
+            f"video.truth {cfg.video.truth} holds the heights of {truth.shape[0]} selected "
+            f"frames, but the video hands out {info.frames}; give one per frame"
+        )
 
     def chunks(size: int, device: torch.device) -> Iterator[Chunk]:
         start = 0
@@ -188,8 +194,8 @@ def _video_source(cfg: Config) -> Source:
             if truth is not None:
                 if start + n > truth.shape[0]:
                     raise VideoError(
-                        f"{cfg.video.truth} holds the heights of {truth.shape[0]} selected frames "
-                        f"but the video has more"
+                        f"video.truth {cfg.video.truth} holds the heights of {truth.shape[0]} "
+                        "selected frames, but the video has more; give one per frame"
                     )
                 heights = torch.from_numpy(truth[start : start + n]).to(device)
             yield Chunk(start, frames.to(device), heights)
