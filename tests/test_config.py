@@ -31,6 +31,12 @@ def test_extends_merges_nested_sections(tmp_path):
     assert (cfg.sph.cfl, cfg.sph.viscosity, cfg.seed) == (0.2, 0.1, 1)
 
 
+def test_an_empty_extends_is_refused_by_name(tmp_path):
+    child = write(tmp_path, "child.yaml", {"extends": ""})
+    with pytest.raises(ConfigError, match="extends must name one YAML file, got ''"):
+        load_config(child)
+
+
 def test_overrides_parse_yaml_values():
     cfg = load_config(None, ["sph.cfl=0.25", "video.resize=[32, 48]", "fluid.spacing=auto"])
     assert cfg.sph.cfl == 0.25

@@ -779,7 +779,7 @@ def _read_yaml_chain(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
     parent = data.pop("extends", None)
     if parent is None:
         return data
-    if not isinstance(parent, str):
+    if not isinstance(parent, str) or not parent.strip():
         raise ConfigError(f"config {path}: extends must name one YAML file, got {parent!r}")
     base = _read_yaml_chain(path.parent / parent, seen + (path,))
     return _merge(base, data)

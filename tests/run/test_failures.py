@@ -604,6 +604,12 @@ def test_a_file_written_onto_a_folder_or_a_device_is_refused_and_the_device_stay
     assert fifo.is_fifo() and sorted(p.name for p in tmp_path.iterdir()) == ["out.json"]
 
 
+def test_a_resume_of_a_file_says_it_is_a_file(tmp_path, capsys):
+    path = _write(tmp_path / "run", b"x")
+    assert main(["reconstruct", str(GENTLE), "--resume", str(path)]) == 2
+    assert "it is a file, not a run directory" in capsys.readouterr().err
+
+
 def test_a_run_name_that_leaves_runs_is_refused(tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     for name in (str(tmp_path / "elsewhere"), "../up"):

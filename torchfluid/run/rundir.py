@@ -170,7 +170,8 @@ class RunDirectory:
             raise UserError("resume needs the run directory")
         path = Path(out)
         if not path.is_dir():
-            raise UserError(f"cannot resume {path}: no such directory")
+            what = "it is a file, not a run directory" if path.exists() else "no such directory"
+            raise UserError(f"cannot resume {path}: {what}")
         run = cls(path, None)
         run._lock()
         try:
