@@ -178,13 +178,9 @@ def _video_source(cfg: Config) -> Source:
         frame_size=tuple(video.frame_size), pixel_size=float(cfg.video.pixel_size),
         synthetic=False,
     )
-    truth = None if cfg.video.truth is None else _video_truth(cfg.video, info)
     # an image folder's count is exact (a video file's is the container's say-so)
-    if truth is not None and video.kind != "video" and truth.shape[0] < (info.frames or 0):
-        raise VideoError(
-            f"video.truth {cfg.video.truth} holds the heights of {truth.shape[0]} selected "
-            f"frames, but the video hands out {info.frames}; give one per frame"
-        )
+    exact = video.kind != "video"
+    truth = None if cfg.video.truth is None else _video_truth(cfg.video, info, exact)
 
     def chunks(size: int, device: torch.device) -> Iterator[Chunk]:
         start = 0
@@ -204,8 +200,9 @@ def _video_source(cfg: Config) -> Source:
     return Source(info, chunks, GroundTruth())
 
 
-def _video_truth(video_cfg, info: SourceInfo):
-    """The selected frames' ground-truth heights of ``video.truth`` (float32 numpy)."""
+def _video_truth(video_cfg, info: SourceInfo, exact_count: bool):
+    """The selected frames' ground-truth heights of ``video.truth`` (float32 numpy), checked
+    against the frames handed out where ``exact_count`` says their count is known exactly."""
     import numpy as np
 
     path = video_cfg.truth
@@ -236,6 +233,11 @@ def _video_truth(video_cfg, info: SourceInfo):
     if bad:
         raise VideoError(f"video.truth {path}: {bad:,} heights of the selected frames are NaN or "
                          "inf; the truth must be finite wherever it is given")
+    if exact_count and selected.shape[0] < (info.frames or 0):
+        raise VideoError(
+            f"video.truth {path} holds the heights of {selected.shape[0]} selected frames, but "
+            f"the video hands out {info.frames}; give one per frame"
+        )
     mean, std = float(selected.mean(dtype=np.float64)), float(selected.std(dtype=np.float64))
     if abs(mean) > TRUTH_MEAN_WARN_STDS * std:
         log.warning(

@@ -645,7 +645,13 @@ class WCSPHSolver:
         self._check_cache(cache)
         if cache is not None and cache.positions is positions:
             return cache.neighbors
-        nl = None if cache is None else cache.neighbors
+        return self._list_at(positions, None if cache is None else cache.neighbors, step_length)
+
+    def _list_at(
+        self, positions: Tensor, nl: NeighborList | None, step_length: float | None
+    ) -> NeighborList:
+        """``nl`` updated to ``positions`` (rebuilt past half its skin), or a new list where
+        there is none or it is of another particle count."""
         skin = self.skin_for(step_length)
         if nl is None or nl.n_query != positions.shape[0]:
             nl = self.build_neighbors(positions, skin)
@@ -1007,8 +1013,7 @@ class WCSPHSolver:
             v, v_t, speed = velocity
             return replace(base, velocities=v, velocity_columns=v_t, max_speed=speed)
         if base is None and neighbors is not None:
-            nl = update_neighbor_list(neighbors, x, compile=self.compile,
-                                      skin=self.skin_for(step_length))
+            nl = self._list_at(x, neighbors, step_length)
         else:
             nl = self.neighbor_list(x, base, step_length)
         if base is not None and base.neighbors is nl:
