@@ -34,7 +34,12 @@ from torch import Tensor
 from torchfluid.config import Config
 from torchfluid.errors import ConfigError
 from torchfluid.grid import sample_grid
-from torchfluid.guidance.flow import FlowField, deadbeat_flow, flow_acceleration
+from torchfluid.guidance.flow import (
+    FlowField,
+    deadbeat_flow,
+    flow_acceleration,
+    relaxation_closure,
+)
 from torchfluid.guidance.fluid import (
     FluidBlock,
     block_from_config,
@@ -469,6 +474,25 @@ def frame_schedule(cfg: Config, fps: float, block: FluidBlock) -> FrameSchedule:
     return FrameSchedule.within(fps, acoustic_step(cfg, block), g.interpolate)
 
 
+def flow_closure(cfg: Config, schedule: FrameSchedule, w_flow: float) -> float:
+    """``guidance.flow_closure``, or for ``auto`` the share of a flow's displacement that
+    particles at rest cover while relaxing towards it at ``w_flow`` over a frame's steps
+    (:func:`~torchfluid.guidance.flow.relaxation_closure`; 1 with the flow off).
+
+    Example:
+        >>> from torchfluid.config import load_config
+        >>> cfg = load_config(None, ["guidance.flow_closure=auto"])
+        >>> round(flow_closure(cfg, FrameSchedule.from_rates(25.0, 0.04 / 15), 80.0), 3)
+        0.705
+    """
+    closure = cfg.guidance.flow_closure
+    if closure != "auto":
+        return float(closure)
+    if w_flow <= 0:
+        return 1.0
+    return relaxation_closure(w_flow, schedule.dt, schedule.steps_per_frame)
+
+
 def settle_step(cfg: Config, block: FluidBlock) -> float | None:
     """The fixed step of the settle: at most ``guidance.settle_dt`` and :func:`acoustic_step`
     (the lattice released under the settle's drag is as stable there as a guided fluid, and
@@ -548,6 +572,9 @@ class Reconstructor:
         self.weights = GuidanceWeights.from_paper_units(
             cfg.guidance.w_a, cfg.guidance.w_m, b.h, self.schedule.dt, cfg.guidance.w_flow
         )
+        #: the share of the interior flow's displacement a frame's steps cover
+        #: (``guidance.flow_closure``)
+        self.flow_closure = flow_closure(cfg, self.schedule, self.weights.w_flow)
         self.columns = target_grid(self.extent_x, self.extent_y, b.spacing, device=device)
         #: the (ny, nx) grid the columns form, x fastest
         self.column_shape = target_grid_shape(self.extent_x, self.extent_y, b.spacing)
@@ -804,12 +831,16 @@ class Reconstructor:
         """The flow that brings the fluid's surface (``surface``, :meth:`surface` of ``fluid``
         when None) onto ``targets`` in one frame interval
         (:func:`~torchfluid.guidance.flow.deadbeat_flow`), or None when ``guidance.w_flow`` is 0.
+
+        The particles approach the flow at ``w_flow`` rather than moving with it from the frame's
+        start, so the rate asked is the gap's over :attr:`flow_closure` of the interval.
         """
         if self.weights.w_flow <= 0:
             return None
         return self.gap_flow(
             self.target_surface(targets, target_offset),
-            self.surface(fluid) if surface is None else surface, self.schedule.frame_interval,
+            self.surface(fluid) if surface is None else surface,
+            self.flow_closure * self.schedule.frame_interval,
         )
 
     def gap_flow(self, want: Tensor, surface: Tensor, interval: float) -> FlowField:

@@ -13,6 +13,7 @@ from torchfluid.guidance.flow import (
     deadbeat_flow,
     flow_acceleration,
     potential_flow,
+    relaxation_closure,
 )
 from torchfluid.pipeline import Reconstructor
 
@@ -131,28 +132,76 @@ def test_implicit_relaxation_never_overshoots():
     assert ((v_next > 0.98) & (v_next <= 1.0)).all()
 
 
+@pytest.mark.parametrize("rate, steps", [(80.0, 15), (40.0, 15), (80.0, 40), (500.0, 3)])
+def test_the_closure_is_the_stepped_relaxations_displacement(rate, steps):
+    """A particle at rest, relaxed towards a unit flow by :func:`flow_acceleration` and moved by
+    symplectic Euler over one 0.04 s frame, covers ``relaxation_closure`` of the flow's 0.04 m;
+    at many small steps that is the continuous 1 - (1 - exp(-w T)) / (w T)."""
+    interval = 0.04
+    dt = interval / steps
+    v, x = torch.zeros(1, 3, dtype=torch.float64), torch.zeros(1, 3, dtype=torch.float64)
+    for _ in range(steps):
+        v = v + dt * flow_acceleration(v, torch.ones_like(v), rate, implicit_dt=dt)
+        x = x + dt * v
+    assert relaxation_closure(rate, dt, steps) == pytest.approx(x[0, 2].item() / interval,
+                                                                rel=1e-12)
+    fine = relaxation_closure(rate, interval / 20000, 20000)
+    assert fine == pytest.approx(1 - (1 - math.exp(-rate * interval)) / (rate * interval),
+                                 rel=1e-3)
+
+
 @pytest.fixture(scope="module")
 def settled_flow():
-    cfg = tiny_config("guidance.w_a=0", "guidance.w_m=0", "guidance.w_flow=40")
+    cfg = tiny_config("guidance.w_a=0", "guidance.w_m=0", "guidance.w_flow=80",
+                      "guidance.flow_closure=auto")
     rec = Reconstructor(cfg, (PIXELS, PIXELS), EXTENT / PIXELS, 25.0, torch.device("cpu"))
     return rec, rec.start()
 
 
 @pytest.mark.slow
 def test_the_flow_alone_carries_the_surface_onto_the_targets(settled_flow):
-    """With Eq. 2 and 4 off, w_flow = 40/s brings the settled surface most of the way onto a
-    standing wave's crest within a few frames; with it off too the surface stays flat."""
+    """With Eq. 2 and 4 off, w_flow = 80/s (``flow_closure: auto``) brings the settled surface
+    most of the way onto a standing wave's crest in one frame and keeps it there: it rings about
+    the held crest by less than a quarter of the step."""
     rec, begin = settled_flow
     state, offset, level = begin.fluid, begin.target_offset, begin.still_level
     low = standing_wave(0.012, 0.1, 0.4)  # the crest, held
     goal = rec.target_surface(rec.targets(low, None, offset, level), offset)
     start = (rec.surface(state) - goal).pow(2).mean().sqrt().item()
+    errors = []
     for frame in range(4):
         result = rec.advance_frame(state, frame, rec.targets(low, None, offset, level), offset)
         state = result.state
-    after = (result.surface - goal).pow(2).mean().sqrt().item()
-    assert after < 0.3 * start
-    assert sum(s.rollbacks for s in result.steps) == 0
+        errors.append((result.surface - goal).pow(2).mean().sqrt().item())
+        assert sum(s.rollbacks for s in result.steps) == 0
+    assert max(errors) < 0.25 * start
+
+
+def closed_share(rec, begin, crest):
+    """The share of the gap to a held crest that one frame from the settled fluid closes."""
+    state, offset, level = begin.fluid, begin.target_offset, begin.still_level
+    targets = rec.targets(crest, None, offset, level)
+    gap = rec.target_surface(targets, offset) - rec.surface(state)
+    moved = rec.advance_frame(state, 0, targets, offset).surface - rec.surface(state)
+    gap, moved = gap - gap.mean(), moved - moved.mean()
+    return ((moved * gap).sum() / (gap * gap).sum()).item()
+
+
+@pytest.mark.slow
+def test_the_flow_closure_scales_what_a_frame_closes(settled_flow):
+    """With Eq. 2 and 4 off, the surface a frame moves is linear in the rise rate asked: asked
+    for gap / (closure T) instead of gap / T it closes 1 / closure times as much of the gap
+    (1.42x at 80/s and 21 steps a frame), four fifths of it instead of a little over half."""
+    rec, begin = settled_flow
+    crest = standing_wave(0.012, 0.1, 0.4)
+    plain = Reconstructor(tiny_config("guidance.w_a=0", "guidance.w_m=0", "guidance.w_flow=80",
+                                      "guidance.flow_closure=1"),
+                          (PIXELS, PIXELS), EXTENT / PIXELS, 25.0, torch.device("cpu"))
+    closure = relaxation_closure(80.0, rec.schedule.dt, rec.schedule.steps_per_frame)
+    assert rec.flow_closure == pytest.approx(closure) and plain.flow_closure == 1.0
+    closed, closed_plain = closed_share(rec, begin, crest), closed_share(plain, begin, crest)
+    assert closed / closed_plain == pytest.approx(1 / closure, rel=0.03)
+    assert closed > 0.75 > 0.6 > closed_plain
 
 
 @pytest.mark.slow

@@ -15,7 +15,9 @@ Mirrored at the patch edges for a walled tank (no flow through a wall), periodic
 The rise rate asked of the surface is the one that brings the fluid's own surface onto the
 frame's targets in one frame interval, measured once per frame at the target columns:
 ``w = (target - surface) / T`` ("deadbeat"). Every particle then relaxes towards the flow at the
-rate ``w_flow`` (1/s), integrated implicitly like Eq. 4. The observed ``dz/dt`` instead of the
+rate ``w_flow`` (1/s), integrated implicitly like Eq. 4. A particle that starts the frame at rest
+covers only :func:`relaxation_closure` of the flow's displacement; ``guidance.flow_closure: auto``
+asks for the rate over that share instead. The observed ``dz/dt`` instead of the
 deadbeat rate does worse: the relaxation then damps the corrections Eq. 2 makes
 (docs/BENCHMARKS.md, "Interior flow guidance").
 """
@@ -157,6 +159,25 @@ def deadbeat_flow(
     heights = [depth * (1 - k / (FLOW_LEVELS - 1)) for k in range(FLOW_LEVELS)]
     levels = potential_flow(rise, cell, depth, walls, heights)[0]
     return FlowField(levels, cell, floor, depth, periodic=not walls)
+
+
+def relaxation_closure(rate: float, dt: float, steps: int) -> float:
+    """The share of a flow's displacement over ``steps`` steps of ``dt`` that a particle starting
+    at rest covers while its velocity relaxes towards the flow at ``rate`` (1/s), integrated as
+    :func:`flow_acceleration` with ``implicit_dt = dt`` and symplectic Euler.
+
+    After step n the particle moves at ``1 - r^n`` of the flow, ``r = 1 / (1 + rate dt)``; its
+    displacement sums those. The continuous limit is ``1 - (1 - exp(-rate T)) / (rate T)``.
+
+    >>> round(relaxation_closure(80.0, 0.04 / 15, 15), 3)  # the Quickstart: 80/s, 15 steps
+    0.705
+    >>> relaxation_closure(0.0, 0.01, 4)
+    0.0
+    """
+    if rate <= 0 or steps <= 0:
+        return 0.0
+    r = 1.0 / (1.0 + rate * dt)
+    return 1.0 - r * (1.0 - r**steps) / ((1.0 - r) * steps)
 
 
 def flow_acceleration(
