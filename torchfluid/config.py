@@ -437,9 +437,10 @@ class GuidanceConfig:
         "Share of the interior flow's displacement the particles are taken to cover within a "
         "frame: the rise rate asked is gap / (flow_closure T). 1: gap / T; auto: the share a "
         "particle at rest covers while relaxing at w_flow over the frame's steps (0.705 at 80/s "
-        "and 15 steps a frame: torchfluid.guidance.flow.relaxation_closure), which helps coarse "
-        "fluids on open water and costs walled tanks and fine fluids (docs/BENCHMARKS.md, "
-        "\"The flow's closure\").",
+        "and 15 steps a frame: torchfluid.guidance.flow.relaxation_closure; an estimate, which "
+        "leaves out the velocity the fluid starts the frame with and any step the guard "
+        "halves), which helps coarse fluids on open water and costs walled tanks and fine "
+        "fluids (docs/BENCHMARKS.md, \"The flow's closure\").",
         gt=0.0, le=1.0,
     )
     dt: float | Literal["auto"] = param(

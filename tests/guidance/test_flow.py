@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from tests.test_pipeline import EXTENT, PIXELS, standing_wave, tiny_config
+from torchfluid.config import SPHConfig
 from torchfluid.guidance.flow import (
     FLOW_LEVELS,
     FlowField,
@@ -16,6 +17,8 @@ from torchfluid.guidance.flow import (
     relaxation_closure,
 )
 from torchfluid.pipeline import Reconstructor
+from torchfluid.sph.dfsph import DFSPHSolver
+from torchfluid.sph.solver import WCSPHSolver
 
 N = 64
 LENGTH = 1.0
@@ -149,6 +152,30 @@ def test_the_closure_is_the_stepped_relaxations_displacement(rate, steps):
     assert fine == pytest.approx(1 - (1 - math.exp(-rate * interval)) / (rate * interval),
                                  rel=1e-3)
 
+
+
+@pytest.mark.parametrize("solver", [WCSPHSolver, DFSPHSolver])
+def test_the_closure_is_what_the_solvers_step_covers(solver):
+    """A lone particle (no neighbours, no gravity) guided by :func:`flow_acceleration` with
+    ``implicit_dt`` the step, as :func:`~torchfluid.pipeline.guidance_hook` does, moves
+    ``relaxation_closure`` of a unit flow's displacement in 15 steps of either solver."""
+    rate, steps, interval = 80.0, 15, 0.04
+    dt = interval / steps
+    sph = solver((0.0, 0.0, 0.0), (1.0, 1.0, 1.0), 0.05,
+                 SPHConfig(periodic=True, gravity=0.0, v_max=1.0), dtype=torch.float64,
+                 fluid_height=0.5)
+    state = sph.initial_state(torch.tensor([[0.5, 0.5, 0.5]], dtype=torch.float64))
+    flow = torch.tensor([[1.0, 0.0, 0.0]], dtype=torch.float64)
+
+    def hook(s, densities):
+        return flow_acceleration(s.velocities, flow, rate, implicit_dt=dt)
+
+    cache = None
+    for _ in range(steps):
+        state, cache, stats = sph.step(state, cache, dt, hook)
+        assert stats.rollbacks == 0
+    covered = (state.positions[0, 0].item() - 0.5) / interval
+    assert covered == pytest.approx(relaxation_closure(rate, dt, steps), rel=1e-9)
 
 @pytest.fixture(scope="module")
 def settled_flow():
