@@ -959,6 +959,7 @@ class Reconstructor:
         return {
             "particles": b.particle_count(), "spacing": b.spacing, "depth": b.depth, "h": b.h,
             "steps_per_frame": self.schedule.steps_per_frame, "dt": self.schedule.dt,
+            "flow_closure": self.flow_closure,
             "heightfield_stage": self.cfg.heightfield.stage, "device": str(self.device),
         }
 

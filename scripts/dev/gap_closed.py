@@ -7,6 +7,8 @@ Runs ``torchfluid reconstruct CONFIG ...`` into a temporary folder and prints, p
 surface's rise over the frame projected on the gap it started with (target surface minus the
 fluid's surface at the frame's start, both with their means removed, at the target columns):
 1 closes the gap, below 1 lags it, above 1 overshoots (docs/BENCHMARKS.md, "The flow's closure").
+Frame 0's gap is what the fluid's start in frame 0's shape left, near nothing, so its share is
+noise.
 """
 
 import json
@@ -42,9 +44,12 @@ def main() -> None:
     at = args.index("--set") + 1
     try:
         cli(["-q", "reconstruct", *args[:at], *quiet, *args[at:], "--out", f"{out}/run"])
-    except SystemExit:
-        pass
-    summary = json.load(open(f"{out}/run/metrics.json"))["summary"]
+    except SystemExit as exc:
+        if exc.code:
+            shutil.rmtree(out, ignore_errors=True)
+            raise
+    with open(f"{out}/run/metrics.json") as f:
+        summary = json.load(f)["summary"]
     shutil.rmtree(out, ignore_errors=True)
     print(f"surface / truth std {summary['surface_rmse_rel']:.4f}, {summary['particles']} "
           "particles; the share of the gap closed, per frame:")

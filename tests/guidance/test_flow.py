@@ -153,7 +153,6 @@ def test_the_closure_is_the_stepped_relaxations_displacement(rate, steps):
                                  rel=1e-3)
 
 
-
 @pytest.mark.parametrize("solver", [WCSPHSolver, DFSPHSolver])
 def test_the_closure_is_what_the_solvers_step_covers(solver):
     """A lone particle (no neighbours, no gravity) guided by :func:`flow_acceleration` with
@@ -176,6 +175,7 @@ def test_the_closure_is_what_the_solvers_step_covers(solver):
         assert stats.rollbacks == 0
     covered = (state.positions[0, 0].item() - 0.5) / interval
     assert covered == pytest.approx(relaxation_closure(rate, dt, steps), rel=1e-9)
+
 
 @pytest.fixture(scope="module")
 def settled_flow():
