@@ -832,8 +832,9 @@ class Reconstructor:
         when None) onto ``targets`` in one frame interval
         (:func:`~torchfluid.guidance.flow.deadbeat_flow`), or None when ``guidance.w_flow`` is 0.
 
-        The particles approach the flow at ``w_flow`` rather than moving with it from the frame's
-        start, so the rate asked is the gap's over :attr:`flow_closure` of the interval.
+        The rate asked is the gap over :attr:`flow_closure` times the interval (1 by default;
+        ``auto`` allows for the particles approaching the flow at ``w_flow`` rather than moving
+        with it from the frame's start).
         """
         if self.weights.w_flow <= 0:
             return None

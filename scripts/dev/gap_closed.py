@@ -32,7 +32,7 @@ def main() -> None:
         gap = self.target_surface(targets, offset) - start
         rise = result.surface - start
         gap, rise = gap - gap.mean(), rise - rise.mean()
-        shares.append(float((rise * gap).sum() / (gap * gap).sum()))
+        shares.append(float((rise * gap).sum() / (gap * gap).sum().clamp_min(1e-30)))
         return result
 
     pipeline.Reconstructor.advance_frame = measured
