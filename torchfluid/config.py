@@ -144,6 +144,12 @@ class TankConfig:
         "Monaghan alpha of the ground-truth tank's fluid (-1: sph.viscosity, the model's own).",
         ge=-1.0,
     )
+    sound_speed: float = param(
+        0.0,
+        "Speed of sound of the ground-truth tank's fluid, m/s (0: the model's own, from "
+        "sph.sound_speed or sph.v_max).",
+        ge=0.0,
+    )
 
 
 @dataclass(frozen=True)

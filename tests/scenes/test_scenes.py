@@ -204,3 +204,23 @@ def test_sph_tank_fluid_can_differ_from_the_model():
     assert scene.cfg.sph.viscosity == 0.5 and cfg.sph.viscosity == 0.2
     default = SphTankScene(load_config(CONFIG_DIR / "sph_tank.yaml", ["scene.tank.spacing=0.06"]))
     assert default.cfg.sph.viscosity == cfg.sph.viscosity  # -1: the model's own
+
+
+def test_sph_tank_sound_speed_holds_the_truth_when_the_model_softens():
+    """scene.tank.sound_speed fixes the truth's speed of sound while sph.v_max softens the
+    model's; 0 leaves the truth at the model's (ten times sph.v_max)."""
+    from torchfluid.guidance.fluid import make_solver
+    from torchfluid.pipeline import Reconstructor
+    from torchfluid.scenes.sph_tank import SphTankScene
+
+    def speeds(*sets):
+        sized = ["scene.resolution=32", "fluid.spacing=0.06", "fluid.depth=0.18"]
+        cfg = load_config(CONFIG_DIR / "sph_tank.yaml", [*sized, *sets])
+        scene = SphTankScene(cfg)
+        rec = Reconstructor(cfg, (32, 32), cfg.scene.extent / 32, cfg.scene.fps,
+                            torch.device("cpu"))
+        truth = make_solver(scene.block, scene.cfg, torch.device("cpu"))
+        return truth.sound_speed, rec.solver.sound_speed
+
+    assert speeds("sph.v_max=1") == pytest.approx((10.0, 10.0))
+    assert speeds("sph.v_max=1", "scene.tank.sound_speed=18") == pytest.approx((18.0, 10.0))

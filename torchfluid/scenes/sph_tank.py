@@ -57,11 +57,14 @@ class SphTankScene(Scene):
             seed=s.seed, faults=s.faults,
         )
         alpha = cfg.sph.viscosity if s.tank.viscosity < 0 else s.tank.viscosity
-        # The tank's own fluid: particle set, depth and viscosity (each defaults to the model's).
-        # Its Verlet skin is fixed: a skin changes only the order of the sums, but this tank is
-        # chaotic, and the ground truth should not move with the model's list settings.
+        sound = s.tank.sound_speed or cfg.sph.sound_speed
+        # The tank's own fluid: particle set, depth, viscosity and speed of sound (each defaults
+        # to the model's). Its Verlet skin is fixed: a skin changes only the order of the sums,
+        # but this tank is chaotic, and the ground truth should not move with the model's list
+        # settings.
         self.cfg = replace(
-            cfg, sph=replace(cfg.sph, periodic=False, viscosity=alpha, skin=TRUTH_SKIN),
+            cfg, sph=replace(cfg.sph, periodic=False, viscosity=alpha, sound_speed=sound,
+                             skin=TRUTH_SKIN),
             fluid=replace(cfg.fluid, spacing=float(spacing), depth=float(depth)),
         )
         self.block = block_from_config(self.cfg, s.extent, s.extent)
