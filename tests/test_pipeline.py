@@ -4,6 +4,7 @@ the target offset, and bad configs."""
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -315,6 +316,24 @@ def test_unguided_fluid_does_not_follow(settled):
     goal = result.targets.positions[:, 2]
     assert (result.surface - result.surface.mean()).abs().max().item() < 0.002
     assert (goal - goal.mean()).abs().max().item() > 0.009
+    assert abs(result.gap_closed) < 0.1  # and the ground-truth-free figure says so
+
+
+@pytest.mark.slow
+def test_gap_closed_is_the_surfaces_move_projected_on_the_frames_gap(settled):
+    """A guided frame's ``gap_closed`` against the projection computed here in NumPy, from the
+    surface before and after and the targets; from rest, one guided frame closes a part of it."""
+    rec, start = settled
+    offset, level = start.target_offset, start.still_level
+    targets = rec.targets(standing_wave(0.012, 0.1, 0.4), None, offset, level)
+    before = rec.surface(start.fluid).double().numpy()
+    result = rec.advance_frame(start.fluid, 0, targets, offset)
+    gap = rec.target_surface(targets, offset).double().numpy() - before
+    move = result.surface.double().numpy() - before
+    gap, move = gap - gap.mean(), move - move.mean()
+    assert result.gap_closed == pytest.approx(float(move @ gap / (gap @ gap)), rel=1e-6)
+    assert result.gap_rmse == pytest.approx(float(np.sqrt((gap**2).mean())), rel=1e-6)
+    assert 0.3 < result.gap_closed < 1.0
 
 
 @pytest.mark.parametrize(

@@ -296,6 +296,9 @@ class FrameResult:
             ``psnr``, ``ssim``), or None.
         neighbors: the neighbour list the last step handed on (valid at ``state``), for the
             next frame to start from.
+        gap_closed: the share of the frame's gap its surface closed (:func:`gap_closed`; None
+            for no gap).
+        gap_rmse: that gap's RMS, metres (its mean removed).
     """
 
     frame: int
@@ -311,6 +314,27 @@ class FrameResult:
     notes: tuple[str, ...] = ()
     photometric: dict[str, float] | None = None
     neighbors: NeighborList | None = None
+    gap_closed: float | None = None
+    gap_rmse: float | None = None
+
+
+def gap_closed(start: Tensor, want: Tensor, end: Tensor) -> tuple[float | None, float]:
+    """The share of the gap ``want - start`` that the surface's move ``end - start`` closed (its
+    projection on the gap, both with their means removed: 1 closes it, below 1 lags it, above 1
+    overshoots; None for no gap), and the gap's RMS; all (M,) heights at the same columns.
+
+    Example:
+        >>> start, want = torch.zeros(4), torch.tensor([0.01, -0.01, 0.01, -0.01])
+        >>> share, gap = gap_closed(start, want, 0.5 * want)
+        >>> round(share, 6), round(gap, 6)
+        (0.5, 0.01)
+    """
+    gap = (want - start).double()
+    move = (end - start).double()
+    gap, move = gap - gap.mean(), move - move.mean()
+    power = float((gap * gap).sum())
+    share = float((move * gap).sum()) / power if power > 0 else None
+    return share, math.sqrt(power / max(gap.numel(), 1))
 
 
 class TargetPairs:
@@ -882,7 +906,10 @@ class Reconstructor:
         record: list[GuidanceForces] = []
         steps: list[StepStats] = []
         pairs = TargetPairs(self.weights.h, PAIR_SKIN * self.weights.h, self.solver.box)
-        flow = self.interior_flow(fluid, targets, target_offset, surface) if trust_heights else None
+        surface = self.surface(fluid) if surface is None else surface
+        flow = None
+        if trust_heights and self.weights.w_flow > 0:
+            flow = self.interior_flow(fluid, targets, target_offset, surface)
         hook = guidance_hook(targets, self.weights, self.solver, pairs, record, flow)
         interval = self.schedule.frame_interval
         state, start = fluid, fluid.time
@@ -896,9 +923,11 @@ class Reconstructor:
                 )
             state, cache, stats = self.solver.step(state, cache, dt, hook)
             steps.append(stats)
+        end = self.surface(state)
+        closed, gap = gap_closed(surface, self.target_surface(targets, target_offset), end)
         return FrameResult(
-            frame, state, targets, self.surface(state), record[0] if record else None, steps,
-            neighbors=None if cache is None else cache.neighbors,
+            frame, state, targets, end, record[0] if record else None, steps,
+            neighbors=None if cache is None else cache.neighbors, gap_closed=closed, gap_rmse=gap,
         )
 
     def target_surface(self, targets: TargetParticles, target_offset: float) -> Tensor:

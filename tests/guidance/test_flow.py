@@ -205,13 +205,9 @@ def test_the_flow_alone_carries_the_surface_onto_the_targets(settled_flow):
 
 
 def closed_share(rec, begin, crest):
-    """The share of the gap to a held crest that one frame from the settled fluid closes."""
+    """The share of the gap to a held crest that one frame from the settled fluid closed."""
     state, offset, level = begin.fluid, begin.target_offset, begin.still_level
-    targets = rec.targets(crest, None, offset, level)
-    gap = rec.target_surface(targets, offset) - rec.surface(state)
-    moved = rec.advance_frame(state, 0, targets, offset).surface - rec.surface(state)
-    gap, moved = gap - gap.mean(), moved - moved.mean()
-    return ((moved * gap).sum() / (gap * gap).sum()).item()
+    return rec.advance_frame(state, 0, rec.targets(crest, None, offset, level), offset).gap_closed
 
 
 @pytest.mark.slow

@@ -34,7 +34,7 @@ METRIC_KEYS = (
     "psnr_low", "psnr_detail", "ssim_low", "ssim_detail", "lattice_power_db",
     "overbright_fraction", "signal_to_noise", "photometric_residual", "photometric_psnr",
     "photometric_ssim", "photometric_residual_fluid", "photometric_psnr_fluid",
-    "photometric_ssim_fluid", "albedo",
+    "photometric_ssim_fluid", "albedo", "gap_closed", "gap_rmse",
     "light_tilt_est_deg", "light_slant_est_deg", "light_error_deg",
 )
 #: A frame's light-estimate figures (None when the stage does not estimate the light).
@@ -101,6 +101,8 @@ def frame_metrics(
         "mean_neighbors": last.mean_neighbors,
         "rollbacks": sum(s.rollbacks for s in result.steps),
         "neighbor_rebuilds": sum(bool(s.rebuilt) for s in result.steps),
+        "gap_closed": result.gap_closed,
+        "gap_rmse": result.gap_rmse,
         "surface_rmse": None,
         "mesh_surface_rmse": None,
         "heightfield_rmse": None,
@@ -233,6 +235,16 @@ def _mean(rows: list[dict[str, Any]], key: str) -> float | None:
     return float(np.mean(values)) if values else None
 
 
+def _gap_weighted(rows: list[dict[str, Any]]) -> float | None:
+    """The frames' ``gap_closed``, each weighted by its gap's power: a frame with next to no gap
+    (frame 0 after the fluid's start in its shape) says next to nothing of how the fluid
+    follows."""
+    kept = [(r["gap_closed"], r["gap_rmse"] ** 2) for r in rows
+            if r.get("gap_closed") is not None and r.get("gap_rmse")]
+    total = sum(w for _, w in kept)
+    return sum(c * w for c, w in kept) / total if total > 0 else None
+
+
 def summarize(
     rec: Reconstructor, plan: InputPlan, rows: list[dict[str, Any]], target_offset: float,
     still_level: float, settle_seconds: float, threads: dict[str, Any] | None = None,
@@ -261,6 +273,7 @@ def summarize(
         "photometric_psnr_mean": _mean(rows, "photometric_psnr"),
         "photometric_psnr_fluid_mean": _mean(rows, "photometric_psnr_fluid"),
         "surface_to_target_rmse_mean": _mean(rows, "surface_to_target_rmse"),
+        "gap_closed_mean": _gap_weighted(rows),
         "target_alpha_mean": _mean(rows, "target_alpha_mean"),
         "psnr_low_mean": _mean(rows, "psnr_low"),
         "psnr_detail_mean": _mean(rows, "psnr_detail"),
