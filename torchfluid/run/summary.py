@@ -8,6 +8,7 @@ figures behind them and the warnings. A figure the input cannot give is None (nu
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -238,9 +239,19 @@ def _mean(rows: list[dict[str, Any]], key: str) -> float | None:
 def _gap_weighted(rows: list[dict[str, Any]]) -> float | None:
     """The frames' ``gap_closed``, each weighted by its gap's power: a frame with next to no gap
     (frame 0 after the fluid's start in its shape) says next to nothing of how the fluid
-    follows."""
-    kept = [(r["gap_closed"], r["gap_rmse"] ** 2) for r in rows
-            if r.get("gap_closed") is not None and r.get("gap_rmse")]
+    follows. Rows without both figures (an older run's, a frame with no gap) or with a
+    non-finite one (which metrics.json holds as null, so a resumed run's rows agree) count for
+    nothing.
+
+    >>> round(_gap_weighted([{"gap_closed": 0.5, "gap_rmse": 0.002}, {"gap_closed": 1.0,
+    ...                      "gap_rmse": 0.001}, {"gap_closed": None, "gap_rmse": 0.0}, {}]), 6)
+    0.6
+    >>> _gap_weighted([{"gap_closed": float("nan"), "gap_rmse": 0.001}]) is None
+    True
+    """
+    kept = [(c, w * w) for r in rows
+            if (c := r.get("gap_closed")) is not None and (w := r.get("gap_rmse")) is not None
+            and math.isfinite(c) and math.isfinite(w) and w > 0]
     total = sum(w for _, w in kept)
     return sum(c * w for c, w in kept) / total if total > 0 else None
 
