@@ -907,9 +907,7 @@ class Reconstructor:
         steps: list[StepStats] = []
         pairs = TargetPairs(self.weights.h, PAIR_SKIN * self.weights.h, self.solver.box)
         surface = self.surface(fluid) if surface is None else surface
-        flow = None
-        if trust_heights and self.weights.w_flow > 0:
-            flow = self.interior_flow(fluid, targets, target_offset, surface)
+        flow = self.interior_flow(fluid, targets, target_offset, surface) if trust_heights else None
         hook = guidance_hook(targets, self.weights, self.solver, pairs, record, flow)
         interval = self.schedule.frame_interval
         state, start = fluid, fluid.time
