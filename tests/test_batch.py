@@ -58,7 +58,8 @@ def fake_reconstruct(cfg, out, progress=True, *, resume=False):
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.yaml").write_text("")
     summary = {"seconds_per_frame": 0.5, "frames": 3, "particles": 100,
-               "surface_to_target_rmse_mean": 0.001 * len(video.name), "warnings": ["w1", "w2"]}
+               "surface_to_target_rmse_mean": 0.001 * len(video.name), "gap_closed_mean": 0.8,
+               "warnings": ["w1", "w2"]}
     (out / "metrics.json").write_text(json.dumps({"status": "complete", "summary": summary}))
     return out
 
@@ -77,6 +78,7 @@ def test_batch_records_a_failed_video_and_resumes(tmp_path, monkeypatch, capsys)
     assert rows[1]["message"] == f"{clips[1]}: cannot be opened as a video"
     assert rows[0]["video"] == str(clips[0]) and rows[0]["warnings"] == "w1; w2"
     assert float(rows[2]["surface_to_target_rmse_mean"]) == pytest.approx(0.006)
+    assert float(rows[2]["gap_closed_mean"]) == pytest.approx(0.8)
     data = json.loads((out / "batch.json").read_text())
     assert data["videos"] == [str(c) for c in clips] and len(data["runs"]) == 3
 

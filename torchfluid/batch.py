@@ -9,9 +9,10 @@ two videos share one), and ``DIR`` gets:
 * ``batch.csv`` and ``batch.json`` - one row per video, in the order given: the run's name, the
   video, its status (``ok``, or ``failed`` with the error's message: an unreadable video or a
   diverged run is recorded and the others go on), the run's ``seconds_per_frame``,
-  ``particles``, ``surface_to_target_rmse_mean`` (what a video without ground truth can say),
-  the fluid's sizes, the counts of held, over-bright and noisy frames, and its warnings. Both are
-  rewritten atomically as each run ends.
+  ``particles``, ``surface_to_target_rmse_mean`` and ``gap_closed_mean`` (what a video without
+  ground truth can say of how the fluid followed its targets), the fluid's sizes, the counts of
+  held, over-bright and noisy frames, and its warnings. Both are rewritten atomically as each
+  run ends.
 
 The config must say what a video does not (``video.pixel_size``, and the light). ``--resume``,
 ``--engine local|ray``, ``--address``, ``--cpus-per-run`` and ``--gpus-per-run`` are those of
@@ -54,6 +55,7 @@ BATCH_FIELDS = (
     "spacing",
     "depth",
     "surface_to_target_rmse_mean",
+    "gap_closed_mean",
     "target_alpha_mean",
     "surface_rmse_mean",
     "depth_rmse_mean",
