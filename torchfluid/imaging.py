@@ -110,14 +110,19 @@ OVERBRIGHT_REFLECTANCE = 1.02
 CLIPPED_BRIGHTNESS = 250 / 255
 
 
+def clipped_pixels(frames: torch.Tensor) -> torch.Tensor:
+    """Which pixels of the frames are at the sensor's ceiling (:data:`CLIPPED_BRIGHTNESS`)."""
+    return frames >= CLIPPED_BRIGHTNESS
+
+
 def clipped_fraction(frames: torch.Tensor) -> torch.Tensor:
     """(T,) share of each of (T, 1, H, W) frames' pixels at the sensor's ceiling
-    (:data:`CLIPPED_BRIGHTNESS`).
+    (:func:`clipped_pixels`).
 
     >>> clipped_fraction(torch.tensor([1.0, 0.5, 0.996, 0.2]).view(1, 1, 2, 2)).tolist()
     [0.5]
     """
-    return (frames >= CLIPPED_BRIGHTNESS).float().mean(dim=(1, 2, 3))
+    return clipped_pixels(frames).float().mean(dim=(1, 2, 3))
 
 
 @dataclass(frozen=True)
@@ -482,7 +487,7 @@ class ImageModel:
         >>> ImageModel(Light(), 0.01, brightness="mean").overbright_fraction(frames).tolist()
         [0.0, 0.0]
         """
-        bright = frames >= CLIPPED_BRIGHTNESS
+        bright = clipped_pixels(frames)
         if self.brightness == "shading":
             bright = bright | (self._reflectance(frames) > OVERBRIGHT_REFLECTANCE)
         return bright.float().mean(dim=(1, 2, 3))
