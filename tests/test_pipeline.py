@@ -2,6 +2,7 @@
 the target offset, and bad configs."""
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -11,10 +12,16 @@ import torch
 from torchfluid.cli import main
 from torchfluid.config import load_config
 from torchfluid.errors import ConfigError
-from torchfluid.guidance.fluid import settle
+from torchfluid.guidance.fluid import block_from_config, settle
 from torchfluid.guidance.schedule import FrameSchedule, steps_within
 from torchfluid.heightfield.quality import frame_problem, noise_sigma
-from torchfluid.pipeline import HeightFieldPass, Reconstructor, acoustic_step, settle_step
+from torchfluid.pipeline import (
+    PAIR_SKIN,
+    HeightFieldPass,
+    Reconstructor,
+    acoustic_step,
+    settle_step,
+)
 from torchfluid.run import reconstruct
 from torchfluid.run.summary import frame_metrics
 from torchfluid.runtime import read_json
@@ -107,18 +114,22 @@ def test_settled_block_is_at_rest_at_the_rest_level(settled):
     assert 0.1 * rec.block.h < start.target_offset < 0.6 * rec.block.h
 
 
-def test_the_still_level_is_the_rest_level_less_the_hydrostatic_compression():
+@pytest.mark.parametrize("flow_speed", [None, 0.1])
+def test_the_still_level_is_the_rest_level_less_the_hydrostatic_compression(flow_speed):
     """A block 0.4 m deep settles under its own weight: with the Tait fluid's sound speed c its
-    density rises by g z / c^2 at depth z, so its surface drops by g H^2 / (2 c^2) (1.0 mm
-    here). The measured still level is that drop below the nominal rest level, to the surface
-    measurement's rounding on the lattice (0.17 mm here: 1.16x)."""
+    density rises by g z / c^2 at depth z, so its surface drops by g H^2 / (2 c^2): 1.0 mm at
+    the fall speed's c = 10 sqrt(2 g H), 2.0 mm (H / 200) at a slow guided flow's
+    c = 10 sqrt(g H). The measured still level is that drop below the nominal rest level, to the
+    surface measurement's rounding on the lattice (0.17 mm at the first: 1.16x)."""
     cfg = load_config(None, ["sph.periodic=true", "fluid.spacing=0.05", "fluid.depth=0.4",
                              "guidance.settle_time=0.5"])
-    rec = Reconstructor(cfg, (16, 16), 0.4 / 16, 25.0, torch.device("cpu"))
+    block = replace(block_from_config(cfg, 0.4, 0.4, PAIR_SKIN), flow_speed=flow_speed)
+    rec = Reconstructor(cfg, (16, 16), 0.4 / 16, 25.0, torch.device("cpu"), block=block)
     start = rec.start()
-    depth, c = rec.block.depth, rec.solver.sound_speed
+    depth, c, g = rec.block.depth, rec.solver.sound_speed, rec.cfg.sph.gravity
+    assert c == pytest.approx(10 * math.sqrt((2 if flow_speed is None else 1) * g * depth))
     drop = rec.block.rest_level - start.still_level
-    assert drop == pytest.approx(rec.cfg.sph.gravity * depth**2 / (2 * c**2), rel=0.25)
+    assert drop == pytest.approx(g * depth**2 / (2 * c**2), rel=0.25)
     assert start.still_level == pytest.approx(rec.surface(start.fluid).mean().item())
 
 
@@ -500,9 +511,9 @@ def test_noisy_frames_are_counted_warned_and_guide_without_the_flow(tmp_path, ca
 
 
 @pytest.mark.slow
-def test_auto_sizing_is_logged_in_the_summary(tmp_path):
+def test_auto_sizing_and_the_speed_of_sound_are_logged_in_the_summary(tmp_path):
     cfg = load_config(GENTLE, [
-        "scene.frames=1", "scene.resolution=32", "guidance.settle_time=0.02",
+        "scene.frames=3", "scene.resolution=32", "guidance.settle_time=0.02",
         "fluid.spacing_bounds=[0.08, 0.2]", "output.render_video=false",
         "output.image_every=0", "output.points_every=0",
     ])
@@ -512,6 +523,10 @@ def test_auto_sizing_is_logged_in_the_summary(tmp_path):
     assert "finest wavelength" in summary["sizing"] and "longest wavelength" in summary["sizing"]
     assert 0.08 <= summary["spacing"] <= 0.2
     assert summary["depth"] >= 2 * summary["spacing"] - 1e-9
+    # the guided fluid's speed of sound from the surface's speed, under sqrt(g H) here
+    assert 0.0 < summary["flow_speed"] < math.sqrt(cfg.sph.gravity * summary["depth"])
+    assert summary["sound_speed"] == pytest.approx(10 * math.sqrt(cfg.sph.gravity
+                                                                  * summary["depth"]))
 
 
 CONFIGS = sorted(p.name for p in CONFIG_DIR.glob("*.yaml"))

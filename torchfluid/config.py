@@ -146,8 +146,8 @@ class TankConfig:
     )
     sound_speed: float = param(
         0.0,
-        "Speed of sound of the ground-truth tank's fluid, m/s (0: the model's own, from "
-        "sph.sound_speed or sph.v_max).",
+        "Speed of sound of the ground-truth tank's fluid, m/s (0: sph.sound_speed, else "
+        "10 sph.v_max, else 10 sqrt(2 g depth), the sloshing fluid's fall speed).",
         ge=0.0,
     )
 
@@ -338,7 +338,11 @@ class SPHConfig:
     gamma: float = param(7.0, "Exponent of the Tait equation of state.", gt=0.0)
     sound_speed: float | None = param(None, "Speed of sound in m/s; None = 10 * v_max.", gt=0.0)
     v_max: float | None = param(
-        None, "Expected maximum speed in m/s for the stiffness; None = sqrt(2 g depth).", gt=0.0
+        None,
+        "Expected maximum speed in m/s for the stiffness; None = for a guided fluid the larger of "
+        "the input surface's largest speed and sqrt(g depth) (1 % compression under its weight), "
+        "else the fall speed sqrt(2 g depth).",
+        gt=0.0,
     )
     viscosity: float = param(0.05, "Monaghan artificial viscosity alpha (fluid-fluid).", ge=0.0)
     boundary_viscosity: float = param(
@@ -442,8 +446,8 @@ class GuidanceConfig:
         1.0,
         "Share of the interior flow's displacement the particles are taken to cover within a "
         "frame: the rise rate asked is gap / (flow_closure T). 1: gap / T; auto: the share a "
-        "particle at rest covers while relaxing at w_flow over the frame's steps (0.705 at 80/s "
-        "and 15 steps a frame: torchfluid.guidance.flow.relaxation_closure; an estimate, which "
+        "particle at rest covers while relaxing at w_flow over the frame's steps (0.706 at 80/s "
+        "and 11 steps a frame: torchfluid.guidance.flow.relaxation_closure; an estimate, which "
         "leaves out the velocity the fluid starts the frame with and any step the guard "
         "halves), which helps coarse fluids on open water and costs walled tanks and fine "
         "fluids (docs/BENCHMARKS.md, \"The flow's closure\").",

@@ -50,7 +50,7 @@ from torchfluid.guidance.fluid import (
 )
 from torchfluid.guidance.forces import GuidanceForces, GuidanceWeights, guidance_acceleration
 from torchfluid.guidance.schedule import FrameSchedule, steps_within
-from torchfluid.guidance.sizing import choose_size
+from torchfluid.guidance.sizing import choose_size, surface_speed
 from torchfluid.guidance.targets import (
     TargetParticles,
     make_targets,
@@ -478,7 +478,7 @@ GUIDED_COURANT = 1.1
 def acoustic_step(cfg: Config, block: FluidBlock) -> float:
     """The longest step of ``block`` with ``c dt / h'`` at most :data:`GUIDED_COURANT`, s."""
     h_prime = 0.5 * cfg.sph.smoothing_ratio * block.spacing
-    return GUIDED_COURANT * h_prime / sound_speed(cfg.sph, block.depth)
+    return GUIDED_COURANT * h_prime / sound_speed(cfg.sph, block.depth, block.flow_speed)
 
 
 def frame_schedule(cfg: Config, fps: float, block: FluidBlock) -> FrameSchedule:
@@ -491,6 +491,9 @@ def frame_schedule(cfg: Config, fps: float, block: FluidBlock) -> FrameSchedule:
         >>> block = FluidBlock.fit(1.0, 1.0, 0.05, 0.2, 0.0, 2.0, True)
         >>> frame_schedule(cfg, 25.0, block).steps_per_frame  # c = 19.8 m/s, h' = 0.05 m
         15
+        >>> guided = replace(block, flow_speed=0.26)  # c = 10 sqrt(g H) = 14.0 m/s
+        >>> frame_schedule(cfg, 25.0, guided).steps_per_frame
+        11
     """
     g = cfg.guidance
     if g.dt != "auto":
@@ -634,13 +637,11 @@ class Reconstructor:
         first = fields_pass(first_frames)
         h, w = info.frame_size
         extent_x, extent_y = w * info.pixel_size, h * info.pixel_size
+        usable = torch.tensor([p is None for p in first.quality.problems], device=first.low.device)
         if cfg.fluid.spacing != "auto" and cfg.fluid.depth != "auto":
             block = block_from_config(cfg, extent_x, extent_y, PAIR_SKIN)
             sizing = "fixed sizes"
         else:
-            usable = torch.tensor(
-                [p is None for p in first.quality.problems], device=first.low.device
-            )
             choice = choose_size(cfg.fluid, first.low, info.pixel_size, valid=usable)
             cap = (coarsest_spacing(extent_x, extent_y, cfg.sph, PAIR_SKIN)
                    if cfg.fluid.spacing == "auto" else None)
@@ -656,6 +657,7 @@ class Reconstructor:
                 f"{choice.reason}{capped} -> tiled: spacing {block.spacing:.4g} m, depth "
                 f"{block.depth:.4g} m, {block.particle_count()} particles"
             )
+        block = replace(block, flow_speed=surface_speed(first.low, info.fps, usable))
         if budget is not None:
             budget.check(
                 fluid_bytes(block.particle_count(), cfg.sph.smoothing_ratio),
@@ -774,7 +776,8 @@ class Reconstructor:
 
         The fluid can reach no other mean level, since its volume is conserved. It lies below
         the block's nominal top (``fluid.rest_level``) by the settling's compression, ``g H /
-        (2 c^2)`` of the depth H (0.25 % at the default sound speed, ten times ``sqrt(2 g H)``),
+        (2 c^2)`` of the depth H (0.5 % at a slow guided flow's sound speed, ten times
+        ``sqrt(g H)``: :func:`~torchfluid.sph.solver.sound_speed`),
         which is a sizeable share of gentle waves: targets reckoned from the nominal top would
         pull the whole surface up against the fluid's volume, and the surface would be scored
         that much low.
@@ -987,6 +990,7 @@ class Reconstructor:
         return {
             "particles": b.particle_count(), "spacing": b.spacing, "depth": b.depth, "h": b.h,
             "steps_per_frame": self.schedule.steps_per_frame, "dt": self.schedule.dt,
+            "sound_speed": self.solver.sound_speed, "flow_speed": b.flow_speed,
             "flow_closure": self.flow_closure,
             "heightfield_stage": self.cfg.heightfield.stage, "device": str(self.device),
         }

@@ -95,7 +95,8 @@ def fluid(video: Path, entry: dict, stage: str, args) -> dict:
     return {"surface_rel": summary["surface_rmse_rel"],
             "fluid_heightfield_rel": summary["heightfield_rmse_mean"] / truth_std,
             "photometric_residual_fluid": summary.get("photometric_residual_fluid_mean"),
-            "particles": summary["particles"], "seconds_per_frame": summary["seconds_per_frame"]}
+            "particles": summary["particles"], "steps_per_frame": summary["steps_per_frame"],
+            "seconds_per_frame": summary["seconds_per_frame"]}
 
 
 def main() -> None:

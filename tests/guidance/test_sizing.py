@@ -8,7 +8,7 @@ import torch
 from torchfluid.config import FluidConfig, SPHConfig, load_config
 from torchfluid.errors import ConfigError
 from torchfluid.guidance.fluid import FluidBlock, block_from_config, coarsest_spacing, make_solver
-from torchfluid.guidance.sizing import choose_size, wavelength_range
+from torchfluid.guidance.sizing import choose_size, surface_speed, wavelength_range
 from torchfluid.sph.state import lattice_block
 
 PIXEL = 1 / 128
@@ -166,3 +166,24 @@ def test_the_tank_of_a_patch_that_is_not_square_has_no_hole_by_its_far_wall():
     near = across & (b[:, 0] < 0) & (b[:, 0] > -s)
     far = across & (b[:, 0] > block.extent_x) & (b[:, 0] < block.extent_x + s)
     assert float(m[far].mean()) == pytest.approx(float(m[near].mean()), rel=1e-5)
+
+
+def test_surface_speed_is_a_linear_waves_a_omega_over_its_usable_frames():
+    """A deep-water wave (2 cm, 0.4 m: w = sqrt(g k)) at 25 fps: the largest rate of its heights
+    is a w, 1 % less over a difference of 1/25 s (``2 a fps sin(w / (2 fps))``); a frame marked
+    unusable (a black frame's zeros) is not differenced, and one frame has no rate."""
+    a, wavelength, fps = 0.02, 0.4, 25.0
+    omega = math.sqrt(9.81 * 2 * math.pi / wavelength)
+    differenced = 2 * a * fps * math.sin(omega / (2 * fps))
+    assert differenced == pytest.approx(a * omega, rel=0.011)
+    x = (torch.arange(64, dtype=torch.float64) + 0.5) / 64
+    t = torch.arange(12, dtype=torch.float64)[:, None] / fps
+    h = (a * torch.sin(2 * math.pi * x / wavelength - omega * t))[:, None, None, :].expand(
+        12, 1, 8, 64).clone()
+    assert surface_speed(h, fps) == pytest.approx(differenced, rel=1e-3)
+    h[5] = 0.0
+    usable = torch.ones(12, dtype=torch.bool)
+    usable[5] = False
+    assert surface_speed(h, fps) > 1.5 * a * omega
+    assert surface_speed(h, fps, usable) == pytest.approx(differenced, rel=1e-3)
+    assert surface_speed(h[:1], fps) == 0.0

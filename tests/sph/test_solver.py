@@ -79,6 +79,18 @@ def test_sound_speed_and_stiffness_from_config():
         WCSPHSolver((0.0, 0.0), (1.0, 0.5), 0.05, SPHConfig(gravity=0.0, periodic=False))
 
 
+def test_sound_speed_is_ten_times_the_larger_of_the_flow_speed_and_sqrt_g_h():
+    """Monaghan's criterion: a slow flow takes 10 sqrt(g H) (1 % compression under the column's
+    weight), a fast one ten times its speed; a given v_max or sound speed overrides both."""
+    walled = SPHConfig(periodic=False)
+    slow = WCSPHSolver((0.0, 0.0), (1.0, 0.5), 0.05, walled, flow_speed=0.2)
+    assert slow.sound_speed == pytest.approx(10 * math.sqrt(9.81 * 0.5))
+    fast = WCSPHSolver((0.0, 0.0), (1.0, 0.5), 0.05, walled, flow_speed=4.0)
+    assert fast.sound_speed == pytest.approx(40.0)
+    given = SPHConfig(v_max=2.0, periodic=False)
+    assert WCSPHSolver((0.0, 0.0), (1.0, 0.5), 0.05, given, flow_speed=4.0).sound_speed == 20.0
+
+
 def test_external_acceleration_is_applied_every_step_with_densities():
     solver, state = small_tank(2)
     calls = []

@@ -169,8 +169,8 @@ def relaxation_closure(rate: float, dt: float, steps: int) -> float:
     After step n the particle moves at ``1 - r^n`` of the flow, ``r = 1 / (1 + rate dt)``; its
     displacement sums those. The continuous limit is ``1 - (1 - exp(-rate T)) / (rate T)``.
 
-    >>> round(relaxation_closure(80.0, 0.04 / 15, 15), 3)  # the Quickstart: 80/s, 15 steps
-    0.705
+    >>> round(relaxation_closure(80.0, 0.04 / 11, 11), 3)  # the Quickstart: 80/s, 11 steps
+    0.706
     >>> relaxation_closure(0.0, 0.01, 4)
     0.0
     """

@@ -45,6 +45,10 @@ class FluidBlock:
         rest_level: z of the still surface.
         smoothing_ratio: kernel support h / spacing.
         periodic: periodic lateral sides (open water) instead of tank walls.
+        flow_speed: the largest speed the guided flow is expected to reach, m/s, for the speed
+            of sound (:func:`~torchfluid.sph.solver.sound_speed`); None = the fall speed
+            ``sqrt(2 g depth)``. :meth:`~torchfluid.pipeline.Reconstructor.for_input` measures
+            it on the input (:func:`~torchfluid.guidance.sizing.surface_speed`).
     """
 
     extent_x: float
@@ -54,6 +58,7 @@ class FluidBlock:
     rest_level: float
     smoothing_ratio: float
     periodic: bool
+    flow_speed: float | None = None
 
     @classmethod
     def fit(
@@ -341,5 +346,6 @@ def make_solver(block: FluidBlock, cfg: Config, device: torch.device) -> WCSPHSo
     open water); the guidance forces enter its step as the external acceleration."""
     b = block
     return make_sph_solver(
-        b.box.lo, b.box.hi, b.spacing, cfg.sph, device=device, fluid_height=b.depth
+        b.box.lo, b.box.hi, b.spacing, cfg.sph, device=device, fluid_height=b.depth,
+        flow_speed=b.flow_speed,
     )

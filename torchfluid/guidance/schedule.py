@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 from torchfluid.errors import ConfigError
 
-#: The most guided steps a video frame may take: frames so far apart (more than 27 s at the
-#: Quickstart's 2.67 ms step) are no guide to the water between them, and each would take hours.
+#: The most guided steps a video frame may take: frames so far apart (more than 36 s at the
+#: Quickstart's 3.64 ms step) are no guide to the water between them, and each would take hours.
 MAX_STEPS_PER_FRAME = 10_000
 
 

@@ -11,9 +11,10 @@ low-frequency heights, as energy-weighted RMS values that lean towards either en
 
 For a single wave both are its wavelength; for a spectrum they bracket its energetic part.
 
-How fast the surface moves does not enter: the interior flow guidance
+How fast the surface moves does not enter the sizes: the interior flow guidance
 (:mod:`torchfluid.guidance.flow`) closes the gap to each frame's targets within the frame, so a
 coarse fluid does not lag a fast surface (docs/BENCHMARKS.md, "Is auto sizing at the knee?").
+It enters the speed of sound, through :func:`surface_speed`.
 """
 
 from __future__ import annotations
@@ -131,3 +132,25 @@ def choose_size(
     if not math.isfinite(spacing) or not math.isfinite(depth):
         raise ValueError(f"could not size the fluid: spacing {spacing}, depth {depth}")
     return SizeChoice(spacing, depth, waves, "; ".join(why) or "fixed sizes")
+
+
+def surface_speed(low: Tensor, fps: float, valid: Tensor | None = None) -> float:
+    """The largest vertical speed (m/s) of (T, 1, H, W) heights over consecutive frames at
+    ``fps``, between frames that ``valid`` (T,) marks usable; 0 with fewer than two in a row.
+
+    It is the targets' largest speed (their vertical velocity is the low field's rate), and in
+    deep water the particles' too: a linear wave's orbits turn at the constant speed ``a w``
+    that the surface reaches vertically.
+
+    >>> t = torch.arange(3.0)[:, None, None, None] / 25  # 1 cm at 1 Hz: a w = 0.0628 m/s
+    >>> v = surface_speed(0.01 * torch.sin(2 * math.pi * t).expand(3, 1, 4, 4), 25.0)
+    >>> abs(v / (0.01 * 2 * math.pi) - 1) < 0.02  # a difference over 1/25 of the period
+    True
+    """
+    if low.shape[0] < 2:
+        return 0.0
+    rate = (low[1:] - low[:-1]).abs().flatten(1).amax(dim=1) * fps
+    usable = torch.isfinite(rate)
+    if valid is not None:
+        usable &= valid[1:] & valid[:-1]
+    return float(rate[usable].max()) if bool(usable.any()) else 0.0

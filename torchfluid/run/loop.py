@@ -588,6 +588,9 @@ def _reconstruct(
             log.info(note)
         if plan.sizing != "fixed sizes":
             log.info("fluid sizing: %s", plan.sizing)
+        log.info("speed of sound %.3g m/s (the input's surface moves at up to %.2g m/s): %d "
+                 "guided steps of %.3g ms a frame", rec.solver.sound_speed, rec.block.flow_speed,
+                 rec.schedule.steps_per_frame, 1e3 * rec.schedule.dt)
         log.info("SPH steps %s (%s)", "compiled" if plan.compiled.enabled else "eager",
                  plan.compiled.reason)
         choice = run_threads(cfg, rec.block.particle_count(), checkpoint)

@@ -237,17 +237,29 @@ def tait_pressure(
 # --------------------------------------------------------------------------- pair passes
 
 
-def sound_speed(cfg: SPHConfig, fluid_height: float) -> float:
+def sound_speed(cfg: SPHConfig, fluid_height: float, flow_speed: float | None = None) -> float:
     """The speed of sound of a fluid ``fluid_height`` deep, m/s: ``sph.sound_speed``, else ten
-    times ``sph.v_max`` or the fall speed ``sqrt(2 g H)`` (a Mach number of 0.1 or less).
+    times ``sph.v_max``, else ten times the larger of the flow's speed and ``sqrt(g H)``.
+
+    Ten times both keeps the density within 1 % of rest under the flow's dynamic pressure and
+    under the column's own weight (Monaghan's criterion: ``c^2 >= max(V^2, g H) / 0.01``).
+    ``flow_speed`` is the largest speed the flow is expected to reach; None means the fall speed
+    ``sqrt(2 g H)`` of a dam break, the fastest a fluid of that depth gets under gravity alone.
 
     Example:
-        >>> round(sound_speed(SPHConfig(), 0.2), 2)
+        >>> round(sound_speed(SPHConfig(), 0.2), 2)  # the fall speed
         19.81
+        >>> round(sound_speed(SPHConfig(), 0.2, flow_speed=0.2), 2)  # a slow guided flow
+        14.01
     """
     if cfg.sound_speed is not None:
         return float(cfg.sound_speed)
-    v_max = cfg.v_max if cfg.v_max is not None else math.sqrt(2.0 * cfg.gravity * fluid_height)
+    if cfg.v_max is not None:
+        v_max = cfg.v_max
+    elif flow_speed is None:
+        v_max = math.sqrt(2.0 * cfg.gravity * fluid_height)
+    else:
+        v_max = max(float(flow_speed), math.sqrt(cfg.gravity * fluid_height))
     if not v_max > 0:
         raise ValueError(
             "cannot derive the speed of sound: gravity or fluid height is 0; "
@@ -459,8 +471,11 @@ class WCSPHSolver:
         config: solver settings (:class:`~torchfluid.config.SPHConfig`); None: its defaults in a
             walled tank (``periodic=False``).
         device, dtype: of all tensors (states must match).
-        fluid_height: depth of the fluid for ``v_max = sqrt(2 g H)`` when neither
-            ``config.sound_speed`` nor ``config.v_max`` is set; default ``hi[-1] - lo[-1]``.
+        fluid_height: depth H of the fluid for the speed of sound when neither
+            ``config.sound_speed`` nor ``config.v_max`` is set (:func:`sound_speed`); default
+            ``hi[-1] - lo[-1]``.
+        flow_speed: the largest speed the flow is expected to reach, m/s, for the speed of
+            sound; None = the fall speed ``sqrt(2 g H)``.
         closed_top: add a lid at ``hi[-1]``.
 
     Example:
@@ -483,6 +498,7 @@ class WCSPHSolver:
         device: torch.device | str | None = None,
         dtype: torch.dtype = torch.float32,
         fluid_height: float | None = None,
+        flow_speed: float | None = None,
         closed_top: bool = False,
     ) -> None:
         cfg = config if config is not None else SPHConfig(periodic=False)
@@ -513,7 +529,7 @@ class WCSPHSolver:
                 raise ConfigError(f"sph.dt_min = {cfg.dt_min:g} s is above {key} = "
                                   f"{ceiling:g} s; the adaptive step lies between them")
         height = fluid_height if fluid_height is not None else self.hi[-1] - self.lo[-1]
-        self.sound_speed = sound_speed(cfg, height)
+        self.sound_speed = sound_speed(cfg, height, flow_speed)
         self.stiffness = cfg.rest_density * self.sound_speed**2 / cfg.gamma
         periodic = tuple([cfg.periodic] * (dim - 1) + [False])
         self.box = Box(self.lo, self.hi, periodic)
