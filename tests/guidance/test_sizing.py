@@ -187,3 +187,4 @@ def test_surface_speed_is_a_linear_waves_a_omega_over_its_usable_frames():
     assert surface_speed(h, fps) > 1.5 * a * omega
     assert surface_speed(h, fps, usable) == pytest.approx(differenced, rel=1e-3)
     assert surface_speed(h[:1], fps) == 0.0
+    assert surface_speed(h, fps, torch.zeros(12, dtype=torch.bool)) == 0.0  # none usable
