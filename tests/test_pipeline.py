@@ -120,7 +120,7 @@ def test_the_still_level_is_the_rest_level_less_the_hydrostatic_compression(flow
     density rises by g z / c^2 at depth z, so its surface drops by g H^2 / (2 c^2): 1.0 mm at
     the fall speed's c = 10 sqrt(2 g H), 2.0 mm (H / 200) at a slow guided flow's
     c = 10 sqrt(g H). The measured still level is that drop below the nominal rest level, to the
-    surface measurement's rounding on the lattice (0.17 mm at the first: 1.16x)."""
+    surface measurement's rounding on the lattice (the fall speed's drop measures 1.16 mm)."""
     cfg = load_config(None, ["sph.periodic=true", "fluid.spacing=0.05", "fluid.depth=0.4",
                              "guidance.settle_time=0.5"])
     block = replace(block_from_config(cfg, 0.4, 0.4, PAIR_SKIN), flow_speed=flow_speed)
@@ -131,6 +131,23 @@ def test_the_still_level_is_the_rest_level_less_the_hydrostatic_compression(flow
     drop = rec.block.rest_level - start.still_level
     assert drop == pytest.approx(g * depth**2 / (2 * c**2), rel=0.25)
     assert start.still_level == pytest.approx(rec.surface(start.fluid).mean().item())
+
+
+def test_a_stiffer_truths_particles_start_as_they_are_at_this_fluids_still_level():
+    """A truth settled at twice this fluid's speed of sound is compressed a quarter as much: the
+    run starts from its particles as they are (matched by index), but reckons heights from the
+    level this fluid settles to, g H^2 / 2 (1/c^2 - 1/c_truth^2) below theirs (1.5 mm here)."""
+    cfg = load_config(None, ["sph.periodic=true", "fluid.spacing=0.05", "fluid.depth=0.4",
+                             "guidance.settle_time=0.5"])
+    rec = Reconstructor(cfg, (16, 16), 0.4 / 16, 25.0, torch.device("cpu"))
+    c, g, depth = rec.solver.sound_speed, cfg.sph.gravity, rec.block.depth
+    stiff = replace(cfg, sph=replace(cfg.sph, sound_speed=2 * c))
+    truth = Reconstructor(stiff, (16, 16), 0.4 / 16, 25.0, torch.device("cpu")).start()
+    start = rec.start(truth.fluid.positions)
+    assert torch.equal(start.fluid.positions, truth.fluid.positions)
+    drop = truth.still_level - start.still_level
+    assert drop == pytest.approx(g * depth**2 / 2 * (1 / c**2 - 1 / (2 * c) ** 2), rel=0.25)
+    assert start.still_level == pytest.approx(rec.start().still_level, abs=1e-4)
 
 
 @pytest.mark.slow
@@ -510,7 +527,6 @@ def test_noisy_frames_are_counted_warned_and_guide_without_the_flow(tmp_path, ca
     assert summary["surface_rmse_mean"] == off["summary"]["surface_rmse_mean"]
 
 
-@pytest.mark.slow
 def test_auto_sizing_and_the_speed_of_sound_are_logged_in_the_summary(tmp_path):
     cfg = load_config(GENTLE, [
         "scene.frames=3", "scene.resolution=32", "guidance.settle_time=0.02",

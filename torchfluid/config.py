@@ -147,7 +147,7 @@ class TankConfig:
     sound_speed: float = param(
         0.0,
         "Speed of sound of the ground-truth tank's fluid, m/s (0: sph.sound_speed, else "
-        "10 sph.v_max, else 10 sqrt(2 g depth), the sloshing fluid's fall speed).",
+        "10 sph.v_max, else a free fluid's 10 sqrt(2 g depth), the fall speed's).",
         ge=0.0,
     )
 
@@ -225,7 +225,13 @@ class VideoConfig:
     fps: float | None = param(
         None, "Frame rate; None = read it from the file (images: 25).", gt=0.0
     )
-    chunk_size: int = param(16, "Frames read and processed at once (memory bound).", ge=1)
+    chunk_size: int = param(
+        16,
+        "Frames read and processed at once (memory bound); the first chunk also sizes the fluid "
+        "(fluid.spacing/depth: auto) and its speed of sound (the surface's speed, from two "
+        "frames on).",
+        ge=1,
+    )
     truth: str | None = param(
         None,
         "Ground truth of the video: an .npz with 'heights' (T, 1, H, W) in metres relative to "

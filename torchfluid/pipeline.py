@@ -80,7 +80,7 @@ from torchfluid.render.views import PatchView
 from torchfluid.runtime import CompileChoice, choose_compile
 from torchfluid.sph import compile_available, compile_cache_warm
 from torchfluid.sph.neighbors import NeighborList, minimum_image, neighbor_pairs, wrap_positions
-from torchfluid.sph.solver import StepStats, WCSPHSolver, sound_speed
+from torchfluid.sph.solver import StepStats, WCSPHSolver, sound_speed, sound_speed_source
 from torchfluid.sph.state import FluidState
 
 #: Passes of :meth:`Reconstructor.shape_start`. On a test-set sea (windsea_t250, pentland,
@@ -470,8 +470,10 @@ def light_warnings(estimate: LightEstimate, tolerance_deg: float = 5.0) -> list[
 
 
 #: ``guidance.dt: auto`` and the settle: the largest acoustic Courant number ``c dt / h'`` of a
-#: step. Both stability maps (docs/BENCHMARKS.md "Stability maps") hold every guided cell stable
-#: up to 1.1 and lose every one from 2.2 on; the dam break's edge is 1.6-3.2.
+#: step. The guided stability maps (docs/BENCHMARKS.md "Stability maps") hold every cell up to
+#: 64x the paper's weights stable at 1.1 at the fall speed's sound, and every one up to 16x at 1.6
+#: at a guided fluid's softer sound; none is usable from 2.2 (3.2 at the softer sound) on. The dam
+#: break's edge is 1.6-3.2.
 GUIDED_COURANT = 1.1
 
 
@@ -679,15 +681,23 @@ class Reconstructor:
     def start(self, positions: Tensor | None = None) -> ReconstructionState:
         """The state before frame 0: the block's lattice settled unguided for
         ``guidance.settle_time``, or the already settled ``positions`` of a simulated ground
-        truth (so that particles match by index); the target offset and the still level are
-        measured on it."""
+        truth as they are (so that particles match by index); the target offset and the still
+        level are measured on the fluid settled.
+
+        A truth's particles are settled at its own speed of sound, which may be stiffer than
+        this fluid's (a free fluid's against a guided one's): this fluid then settles further
+        during its first frames, so its levels are measured on a copy settled here."""
+
+        def settled(state: FluidState) -> FluidState:
+            return settle(self.solver, state, self.cfg.guidance,
+                          dt=settle_step(self.cfg, self.block))
+
         if positions is None:
-            x = self.block.lattice(self.device)
-            fluid = settle(self.solver, self.solver.initial_state(x), self.cfg.guidance,
-                           dt=settle_step(self.cfg, self.block))
+            fluid = at_rest = settled(self.solver.initial_state(self.block.lattice(self.device)))
         else:
             fluid = self.solver.initial_state(positions.to(self.device, self.solver.dtype))
-        offset, level = self.covered_depth(fluid), self.still_level(fluid)
+            at_rest = settled(fluid)
+        offset, level = self.covered_depth(at_rest), self.still_level(at_rest)
         fluid = fluid.replace(time=-self.schedule.frame_interval, step=0, densities=fluid.densities)
         return ReconstructionState(fluid, fluid.positions.clone(), offset, level)
 
@@ -983,6 +993,11 @@ class Reconstructor:
         return heights.to(self.columns.device)
 
     # ------------------------------------------------------------------ reporting
+
+    def sound_speed_source(self) -> str:
+        """What the solver's speed of sound was taken from, in words
+        (:func:`~torchfluid.sph.solver.sound_speed_source`)."""
+        return sound_speed_source(self.cfg.sph, self.block.depth, self.block.flow_speed)
 
     def describe(self) -> dict[str, Any]:
         """The sizes and settings a run reports (plain types)."""

@@ -178,6 +178,12 @@ class GuidedBlock:
     amplitude: float = 0.012
     period: float = 0.4
 
+    @property
+    def surface_speed(self) -> float:
+        """The standing wave's largest vertical speed, ``2 pi A / period``, m/s (what a run
+        measures on its input for the speed of sound)."""
+        return 2 * math.pi * self.amplitude / self.period
+
     def overrides(self) -> list[str]:
         """The config of the block (``load_config(None, ...)`` overrides)."""
         return [
@@ -202,12 +208,16 @@ def standing_wave(block: GuidedBlock, t: float) -> Tensor:
 
 
 def guided_reconstructor(block: GuidedBlock, device: torch.device, *overrides: str):
-    """A :class:`~torchfluid.pipeline.Reconstructor` of the block with extra overrides."""
-    from torchfluid.pipeline import Reconstructor
+    """A :class:`~torchfluid.pipeline.Reconstructor` of the block with extra overrides, at the
+    speed of sound a run of the standing wave's video takes."""
+    from torchfluid.guidance.fluid import block_from_config
+    from torchfluid.pipeline import PAIR_SKIN, Reconstructor
 
     cfg = load_config(None, [*block.overrides(), *overrides])
     pixel = block.extent / block.pixels
-    return Reconstructor(cfg, (block.pixels, block.pixels), pixel, block.fps, device)
+    fluid = replace(block_from_config(cfg, block.extent, block.extent, PAIR_SKIN),
+                    flow_speed=block.surface_speed)
+    return Reconstructor(cfg, (block.pixels, block.pixels), pixel, block.fps, device, block=fluid)
 
 
 def guided_run(

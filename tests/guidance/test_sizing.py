@@ -168,10 +168,11 @@ def test_the_tank_of_a_patch_that_is_not_square_has_no_hole_by_its_far_wall():
     assert float(m[far].mean()) == pytest.approx(float(m[near].mean()), rel=1e-5)
 
 
-def test_surface_speed_is_a_linear_waves_a_omega_over_its_usable_frames():
+def test_surface_speed_is_a_linear_wave_s_a_omega_over_its_usable_frames():
     """A deep-water wave (2 cm, 0.4 m: w = sqrt(g k)) at 25 fps: the largest rate of its heights
-    is a w, 1 % less over a difference of 1/25 s (``2 a fps sin(w / (2 fps))``); a frame marked
-    unusable (a black frame's zeros) is not differenced, and one frame has no rate."""
+    is a w, 1 % less over a difference of 1/25 s (``2 a fps sin(w / (2 fps))``). A frame marked
+    unusable (a black frame's zeros) is not differenced, a few bad pixels (a glint's spike, NaN)
+    do not count, and one frame or none usable in a row has no rate."""
     a, wavelength, fps = 0.02, 0.4, 25.0
     omega = math.sqrt(9.81 * 2 * math.pi / wavelength)
     differenced = 2 * a * fps * math.sin(omega / (2 * fps))
@@ -179,12 +180,15 @@ def test_surface_speed_is_a_linear_waves_a_omega_over_its_usable_frames():
     x = (torch.arange(64, dtype=torch.float64) + 0.5) / 64
     t = torch.arange(12, dtype=torch.float64)[:, None] / fps
     h = (a * torch.sin(2 * math.pi * x / wavelength - omega * t))[:, None, None, :].expand(
-        12, 1, 8, 64).clone()
-    assert surface_speed(h, fps) == pytest.approx(differenced, rel=1e-3)
+        12, 1, 32, 64).clone()
+    assert surface_speed(h, fps) == pytest.approx(differenced, rel=2e-3)
+    spiky = h.clone()
+    spiky[3, 0, 5, 7], spiky[8, 0, 20, 30], spiky[9, 0, 1, 1] = 2.0, -1.0, math.nan
+    assert surface_speed(spiky, fps) == pytest.approx(differenced, rel=2e-3)
     h[5] = 0.0
     usable = torch.ones(12, dtype=torch.bool)
     usable[5] = False
     assert surface_speed(h, fps) > 1.5 * a * omega
-    assert surface_speed(h, fps, usable) == pytest.approx(differenced, rel=1e-3)
-    assert surface_speed(h[:1], fps) == 0.0
-    assert surface_speed(h, fps, torch.zeros(12, dtype=torch.bool)) == 0.0  # none usable
+    assert surface_speed(h, fps, usable) == pytest.approx(differenced, rel=2e-3)
+    assert surface_speed(h[:1], fps) is None
+    assert surface_speed(h, fps, torch.zeros(12, dtype=torch.bool)) is None

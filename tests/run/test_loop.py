@@ -30,6 +30,7 @@ from torchfluid.io.ply import read_ply
 from torchfluid.pipeline import ReconstructionState, Reconstructor
 from torchfluid.render.views import CAPTION_HEIGHT, PANEL_SIZE
 from torchfluid.run import checkpoints, load_checkpoint, reconstruct
+from torchfluid.runtime import write_torch
 
 #: Every test here runs a reconstruction (or uses a fixture that does).
 pytestmark = pytest.mark.slow
@@ -315,6 +316,27 @@ def test_resume_refuses_another_config(config_file, straight, capsys):
     assert code == 2
     err = capsys.readouterr().err
     assert "scene.frames (5, run: 4)" in err and len(err.strip().splitlines()) == 1
+
+
+def test_resume_refuses_another_speed_of_sound(config_file, tmp_path, capsys):
+    """A checkpoint records the speed of sound and the guided steps its run took; a resume that
+    would take others (another torchfluid, another input) stops with one line and leaves the
+    run as it was."""
+    run = reconstruct(load_config(config_file), tmp_path / "run", progress=False, stop_after=2)
+    path = checkpoints(run)[-1]
+    payload = load_checkpoint(path)
+    recorded = payload["schedule"]
+    assert recorded["steps_per_frame"] == _metrics(run)["summary"]["steps_per_frame"]
+    payload["schedule"] = {**recorded, "sound_speed": 1.5 * recorded["sound_speed"],
+                           "steps_per_frame": recorded["steps_per_frame"] + 4}
+    write_torch(path, payload)
+    before = (run / "metrics.json").read_text()
+    capsys.readouterr()  # the notes of the run above
+    assert main(["reconstruct", str(config_file), "--resume", str(run)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "was started at a speed of sound of" in err[0]
+    assert f"{recorded['steps_per_frame'] + 4} guided steps a frame" in err[0]
+    assert (run / "metrics.json").read_text() == before
 
 
 def test_new_run_refuses_a_run_directory(config_file, straight, capsys):

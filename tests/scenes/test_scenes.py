@@ -224,3 +224,25 @@ def test_sph_tank_sound_speed_holds_the_truth_when_the_model_softens():
 
     assert speeds("sph.v_max=1") == pytest.approx((10.0, 10.0))
     assert speeds("sph.v_max=1", "scene.tank.sound_speed=18") == pytest.approx((18.0, 10.0))
+
+
+def test_sph_tank_truth_keeps_the_fall_speed_while_the_guided_model_softens():
+    """The sloshing truth, a free fluid, takes 10 sqrt(2 g H); a run's guided model measures
+    its input surface and takes 10 sqrt(g H) (the slosh moves far slower than sqrt(g H))."""
+    from torchfluid.guidance.fluid import make_solver
+    from torchfluid.io.source import open_source
+    from torchfluid.pipeline import Reconstructor
+    from torchfluid.scenes.sph_tank import SphTankScene
+
+    cfg = load_config(CONFIG_DIR / "sph_tank.yaml", [
+        "scene.resolution=16", "scene.frames=3", "scene.tank.spacing=0.1", "fluid.spacing=0.1",
+        "scene.tank.shake_time=0.02"])
+    scene = SphTankScene(cfg)
+    depth, g = scene.block.depth, cfg.sph.gravity
+    truth = make_solver(scene.block, scene.cfg, torch.device("cpu"))
+    assert truth.sound_speed == pytest.approx(10 * math.sqrt(2 * g * depth))
+    source = open_source(cfg)
+    first = next(source.chunks(cfg.video.chunk_size, torch.device("cpu")))
+    rec, _ = Reconstructor.for_input(cfg, source.info, first.frames, torch.device("cpu"))
+    assert 0 < rec.block.flow_speed < math.sqrt(g * rec.block.depth)
+    assert rec.solver.sound_speed == pytest.approx(10 * math.sqrt(g * rec.block.depth))

@@ -134,9 +134,16 @@ def choose_size(
     return SizeChoice(spacing, depth, waves, "; ".join(why) or "fixed sizes")
 
 
-def surface_speed(low: Tensor, fps: float, valid: Tensor | None = None) -> float:
-    """The largest vertical speed (m/s) of (T, 1, H, W) heights over consecutive frames at
-    ``fps``, between frames that ``valid`` (T,) marks usable; 0 with fewer than two in a row.
+#: The share of a frame pair's pixels that :func:`surface_speed` lets rise faster than it says:
+#: a few bad pixels of a height field (a glint, a dead pixel) are no flow.
+SPEED_QUANTILE = 0.999
+
+
+def surface_speed(low: Tensor, fps: float, valid: Tensor | None = None) -> float | None:
+    """The largest vertical speed (m/s) of (T, 1, H, W) heights between consecutive frames at
+    ``fps``: for each pair of frames that ``valid`` (T,) marks usable, the rise rate that all
+    but a 0.1 % of its finite pixels stay under (:data:`SPEED_QUANTILE`), and the largest over
+    the pairs; None without such a pair (one frame, or none usable in a row).
 
     It is the targets' largest speed (their vertical velocity is the low field's rate), and in
     deep water the particles' too: a linear wave's orbits turn at the constant speed ``a w``
@@ -147,10 +154,13 @@ def surface_speed(low: Tensor, fps: float, valid: Tensor | None = None) -> float
     >>> abs(v / (0.01 * 2 * math.pi) - 1) < 0.02  # a difference over 1/25 of the period
     True
     """
-    if low.shape[0] < 2:
-        return 0.0
-    rate = (low[1:] - low[:-1]).abs().flatten(1).amax(dim=1) * fps
-    usable = torch.isfinite(rate)
-    if valid is not None:
-        usable &= valid[1:] & valid[:-1]
-    return float(rate[usable].max()) if bool(usable.any()) else 0.0
+    pairs = torch.ones(max(low.shape[0] - 1, 0), dtype=torch.bool, device=low.device)
+    if valid is not None and pairs.numel():
+        pairs &= valid[1:] & valid[:-1]
+    speeds = []
+    for k in torch.nonzero(pairs).flatten().tolist():
+        rate = (low[k + 1] - low[k]).abs().flatten() * fps
+        rate = rate[torch.isfinite(rate)]
+        if rate.numel():
+            speeds.append(float(torch.quantile(rate.double(), SPEED_QUANTILE)))
+    return max(speeds) if speeds else None

@@ -20,7 +20,7 @@ from torchfluid.errors import UserError, error_line
 from torchfluid.runtime import write_torch
 
 #: Version of the checkpoint layout (checked on resume).
-CHECKPOINT_FORMAT = 5
+CHECKPOINT_FORMAT = 6
 
 
 def rng_states() -> dict[str, Any]:

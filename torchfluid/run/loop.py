@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import os
 import signal
 import threading
@@ -211,6 +212,7 @@ class RunProgress:
         threads: the run's thread choice (:class:`~torchfluid.runtime.ThreadChoice` as a dict).
         compiled: the run's compile choice (:class:`~torchfluid.runtime.CompileChoice` as a
             dict).
+        schedule: the run's speed of sound and guided steps (:func:`schedule_record`).
     """
 
     state: ReconstructionState
@@ -218,6 +220,7 @@ class RunProgress:
     settle_seconds: float = 0.0
     threads: dict[str, Any] | None = None
     compiled: dict[str, Any] | None = None
+    schedule: dict[str, Any] | None = None
 
     @property
     def frames_done(self) -> int:
@@ -230,6 +233,7 @@ class RunProgress:
             "reconstruction": self.state.to_payload(), "rows": self.rows,
             "settle_seconds": float(self.settle_seconds), "rng": rng_states(),
             "config": to_dict(cfg), "threads": self.threads, "compiled": self.compiled,
+            "schedule": self.schedule,
         }
 
     @classmethod
@@ -237,7 +241,7 @@ class RunProgress:
         return cls(
             ReconstructionState.from_payload(payload["reconstruction"], device),
             list(payload["rows"]), payload["settle_seconds"], payload.get("threads"),
-            payload.get("compiled"),
+            payload.get("compiled"), payload.get("schedule"),
         )
 
 
@@ -515,6 +519,31 @@ def resumed_compile(cfg: Config, checkpoint: dict[str, Any] | None) -> CompileCh
     )
 
 
+def schedule_record(rec: Reconstructor) -> dict[str, Any]:
+    """The speed of sound and the guided steps a run takes (what a resume must take too)."""
+    return {"sound_speed": rec.solver.sound_speed, "steps_per_frame":
+            rec.schedule.steps_per_frame, "dt": rec.schedule.dt}
+
+
+def check_resumed_schedule(recorded: dict[str, Any], rec: Reconstructor, run_dir: Path) -> None:
+    """Refuse a resume whose input and code give another speed of sound or other guided steps
+    than the run's start took: its frames would not continue the same simulation.
+
+    Raises:
+        UserError: they differ.
+    """
+    now = schedule_record(rec)
+    if (recorded["steps_per_frame"] == now["steps_per_frame"]
+            and math.isclose(recorded["sound_speed"], now["sound_speed"], rel_tol=1e-9)):
+        return
+    raise UserError(
+        f"{run_dir} was started at a speed of sound of {recorded['sound_speed']:.4g} m/s and "
+        f"{recorded['steps_per_frame']} guided steps a frame; its input with this torchfluid "
+        f"gives {now['sound_speed']:.4g} m/s and {now['steps_per_frame']}: resume it with the "
+        "torchfluid that started it, or start a new run"
+    )
+
+
 def _holds_run(run_dir: Path) -> bool:
     return bool(checkpoints(run_dir)) or (run_dir / "metrics.json").exists()
 
@@ -583,13 +612,16 @@ def _reconstruct(
         rec, plan = Reconstructor.for_input(
             cfg, source.info, first.frames, device, budget, resumed_compile(cfg, checkpoint)
         )
+        if checkpoint is not None:  # before the notes: a refused resume stays one line
+            check_resumed_schedule(checkpoint["schedule"], rec, directory.path)
         note = source.info.patch_note()
         if note is not None:  # after the checks: a bad input stays one line
             log.info(note)
         if plan.sizing != "fixed sizes":
             log.info("fluid sizing: %s", plan.sizing)
-        log.info("speed of sound %.3g m/s (the input's surface moves at up to %.2g m/s): %d "
-                 "guided steps of %.3g ms a frame", rec.solver.sound_speed, rec.block.flow_speed,
+        log.info("speed of sound %.3g m/s (%s): %d guided steps of %.3g ms a frame",
+                 rec.solver.sound_speed,
+                 rec.sound_speed_source(),
                  rec.schedule.steps_per_frame, 1e3 * rec.schedule.dt)
         log.info("SPH steps %s (%s)", "compiled" if plan.compiled.enabled else "eager",
                  plan.compiled.reason)
@@ -612,6 +644,7 @@ def _reconstruct(
             start = RunProgress(state, settle_seconds=time.perf_counter() - t0)
         start.threads = choice.as_dict()
         start.compiled = plan.compiled.as_dict()
+        start.schedule = schedule_record(rec)
         # the input's last frame, not stop_after's: a stopped run then renders and logs what the
         # uninterrupted one does, and its resume gives the same rows
         count = source.info.frames  # None where a video does not say

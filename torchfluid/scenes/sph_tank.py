@@ -59,9 +59,10 @@ class SphTankScene(Scene):
         alpha = cfg.sph.viscosity if s.tank.viscosity < 0 else s.tank.viscosity
         sound = s.tank.sound_speed or cfg.sph.sound_speed
         # The tank's own fluid: particle set, depth, viscosity and speed of sound (each defaults
-        # to the model's settings; with neither sph.sound_speed nor sph.v_max its c is the fall
-        # speed's 10 sqrt(2 g H), stiffer than a guided model's 10 sqrt(g H)). Its Verlet skin
-        # is fixed: a skin changes only the order of the sums, but this tank is chaotic, and the
+        # to the model's settings; with neither sph.sound_speed nor sph.v_max its c is a free
+        # fluid's, from the fall speed: 10 sqrt(2 g H), stiffer than a guided model's
+        # 10 sqrt(g H), so the truth is the nearer to incompressible water). Its Verlet skin is
+        # fixed: a skin changes only the order of the sums, but this tank is chaotic, and the
         # ground truth should not move with the model's list settings.
         self.cfg = replace(
             cfg, sph=replace(cfg.sph, periodic=False, viscosity=alpha, sound_speed=sound,

@@ -268,6 +268,27 @@ def sound_speed(cfg: SPHConfig, fluid_height: float, flow_speed: float | None = 
     return 10.0 * v_max
 
 
+def sound_speed_source(cfg: SPHConfig, fluid_height: float, flow_speed: float | None = None) -> str:
+    """What :func:`sound_speed` takes for these arguments, in words (for a run's log).
+
+    Example:
+        >>> sound_speed_source(SPHConfig(), 0.2, flow_speed=0.26)
+        "10 sqrt(g H) of the fluid 0.2 m deep; the input's surface moves at up to 0.26 m/s"
+    """
+    if cfg.sound_speed is not None:
+        return "sph.sound_speed"
+    if cfg.v_max is not None:
+        return f"10 sph.v_max = 10 x {cfg.v_max:g} m/s"
+    if flow_speed is None:
+        return f"10 sqrt(2 g H), the fall speed of the fluid {fluid_height:.3g} m deep"
+    floor = math.sqrt(cfg.gravity * fluid_height)
+    if flow_speed > floor:
+        return (f"10 times the input surface's largest speed, {flow_speed:.2g} m/s, above "
+                f"sqrt(g H) = {floor:.2g} m/s")
+    return (f"10 sqrt(g H) of the fluid {fluid_height:.3g} m deep; the input's surface moves at "
+            f"up to {flow_speed:.2g} m/s")
+
+
 def gather_fields(table: Tensor, nbrs: Tensor, by_source: bool = False) -> list[Tensor]:
     """The K fields of a per-source table at the neighbor matrix (N, M): K tensors (N, M),
     gathered in one call.
