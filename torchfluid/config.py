@@ -342,7 +342,10 @@ class SPHConfig:
         le=4.0,
     )
     gamma: float = param(7.0, "Exponent of the Tait equation of state.", gt=0.0)
-    sound_speed: float | None = param(None, "Speed of sound in m/s; None = 10 * v_max.", gt=0.0)
+    sound_speed: float | None = param(
+        None, "Speed of sound in m/s; None = 10 * v_max (sph.v_max's None: the rule there).",
+        gt=0.0,
+    )
     v_max: float | None = param(
         None,
         "Expected maximum speed in m/s for the stiffness; None = for a guided fluid the larger of "

@@ -619,7 +619,7 @@ def _reconstruct(
             log.info(note)
         if plan.sizing != "fixed sizes":
             log.info("fluid sizing: %s", plan.sizing)
-        log.info("speed of sound %.3g m/s (%s): %d guided steps of %.3g ms a frame",
+        log.info("speed of sound %.4g m/s (%s): %d guided steps of %.3g ms a frame",
                  rec.solver.sound_speed,
                  rec.sound_speed_source(),
                  rec.schedule.steps_per_frame, 1e3 * rec.schedule.dt)
