@@ -142,7 +142,7 @@ SPEED_QUANTILE = 0.999
 def surface_speed(low: Tensor, fps: float, valid: Tensor | None = None) -> float | None:
     """The largest vertical speed (m/s) of (T, 1, H, W) heights between consecutive frames at
     ``fps``: for each pair of frames that ``valid`` (T,) marks usable, the rise rate that all
-    but a 0.1 % of its finite pixels stay under (:data:`SPEED_QUANTILE`), and the largest over
+    but 0.1 % of its finite pixels stay under (:data:`SPEED_QUANTILE`), and the largest over
     the pairs; None without such a pair (one frame, or none usable in a row).
 
     It is the targets' largest speed (their vertical velocity is the low field's rate), and in
@@ -161,6 +161,7 @@ def surface_speed(low: Tensor, fps: float, valid: Tensor | None = None) -> float
     for k in torch.nonzero(pairs).flatten().tolist():
         rate = (low[k + 1] - low[k]).abs().flatten() * fps
         rate = rate[torch.isfinite(rate)]
-        if rate.numel():
-            speeds.append(float(torch.quantile(rate.double(), SPEED_QUANTILE)))
+        if rate.numel():  # an order statistic: a selection, where a quantile would sort
+            rank = max(1, math.ceil(SPEED_QUANTILE * rate.numel()))
+            speeds.append(float(torch.kthvalue(rate, rank).values))
     return max(speeds) if speeds else None
