@@ -252,20 +252,7 @@ def sound_speed(cfg: SPHConfig, fluid_height: float, flow_speed: float | None = 
         >>> round(sound_speed(SPHConfig(), 0.2, flow_speed=0.2), 2)  # a slow guided flow
         14.01
     """
-    if cfg.sound_speed is not None:
-        return float(cfg.sound_speed)
-    if cfg.v_max is not None:
-        v_max = cfg.v_max
-    elif flow_speed is None:
-        v_max = math.sqrt(2.0 * cfg.gravity * fluid_height)
-    else:
-        v_max = max(float(flow_speed), math.sqrt(cfg.gravity * fluid_height))
-    if not v_max > 0:
-        raise ValueError(
-            "cannot derive the speed of sound: gravity or fluid height is 0; "
-            "set sph.sound_speed or sph.v_max"
-        )
-    return 10.0 * v_max
+    return _sound_speed_rule(cfg, fluid_height, flow_speed)[0]
 
 
 def sound_speed_source(cfg: SPHConfig, fluid_height: float, flow_speed: float | None = None) -> str:
@@ -275,18 +262,35 @@ def sound_speed_source(cfg: SPHConfig, fluid_height: float, flow_speed: float | 
         >>> sound_speed_source(SPHConfig(), 0.2, flow_speed=0.26)
         "10 sqrt(g H) of the fluid 0.2 m deep; the input's surface moves at up to 0.26 m/s"
     """
+    return _sound_speed_rule(cfg, fluid_height, flow_speed)[1]
+
+
+def _sound_speed_rule(
+    cfg: SPHConfig, fluid_height: float, flow_speed: float | None
+) -> tuple[float, str]:
+    """:func:`sound_speed` and :func:`sound_speed_source` together: the rule in one place."""
     if cfg.sound_speed is not None:
-        return "sph.sound_speed"
-    if cfg.v_max is not None:
-        return f"10 sph.v_max = 10 x {cfg.v_max:g} m/s"
-    if flow_speed is None:
-        return f"10 sqrt(2 g H), the fall speed of the fluid {fluid_height:.3g} m deep"
+        return float(cfg.sound_speed), "sph.sound_speed"
     floor = math.sqrt(cfg.gravity * fluid_height)
-    if flow_speed > floor:
-        return (f"10 times the input surface's largest speed, {flow_speed:.2g} m/s, above "
-                f"sqrt(g H) = {floor:.2g} m/s")
-    return (f"10 sqrt(g H) of the fluid {fluid_height:.3g} m deep; the input's surface moves at "
-            f"up to {flow_speed:.2g} m/s")
+    if cfg.v_max is not None:
+        v_max, source = cfg.v_max, f"10 sph.v_max = 10 x {cfg.v_max:g} m/s"
+    elif flow_speed is None:
+        v_max = math.sqrt(2.0 * cfg.gravity * fluid_height)
+        source = f"10 sqrt(2 g H), the fall speed of the fluid {fluid_height:.3g} m deep"
+    elif flow_speed > floor:
+        v_max = float(flow_speed)
+        source = (f"10 times the input surface's largest speed, {flow_speed:.2g} m/s, above "
+                  f"sqrt(g H) = {floor:.2g} m/s")
+    else:
+        v_max = floor
+        source = (f"10 sqrt(g H) of the fluid {fluid_height:.3g} m deep; the input's surface "
+                  f"moves at up to {flow_speed:.2g} m/s")
+    if not v_max > 0:
+        raise ValueError(
+            "cannot derive the speed of sound: gravity or fluid height is 0; "
+            "set sph.sound_speed or sph.v_max"
+        )
+    return 10.0 * v_max, source
 
 
 def gather_fields(table: Tensor, nbrs: Tensor, by_source: bool = False) -> list[Tensor]:
